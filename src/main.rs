@@ -1,0 +1,2 @@
+//! The `modarm` binary.
+fn main() {}
