@@ -201,6 +201,8 @@ pub struct Assembly {
     /// One body per joint (the parts that move with it).
     pub(crate) bodies: Vec<Body>,
     payload: Payload,
+    /// The configuration-plane decomposition, when the chain has one.
+    pub(crate) planes: Option<crate::planes::Decomposition>,
 }
 
 #[derive(Deserialize)]
@@ -501,10 +503,12 @@ impl Assembly {
             tool_t: Vector3::zeros(),
             bodies: Vec::new(),
             payload: Payload::at_flange(raw.payload_kg),
+            planes: None,
         };
         asm.compile(catalog);
         asm.check_axes()
             .map_err(|what| invalid("module".into(), what))?;
+        asm.planes = crate::planes::Decomposition::find(&asm);
         Ok(asm)
     }
 

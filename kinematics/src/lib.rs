@@ -10,7 +10,11 @@ mod assembly;
 mod catalog;
 mod dynamics;
 mod error;
+mod ik;
+mod jacobian;
+mod planes;
 mod rpy;
+mod subproblems;
 
 pub use assembly::{
     Assembly, AssemblyDescription, Joint, JointDescription, JointKind, Payload, MAX_JOINTS,
@@ -18,4 +22,6 @@ pub use assembly::{
 pub use catalog::{Catalog, JointSize};
 pub use dynamics::GRAVITY;
 pub use error::Error;
+pub use ik::{IkOptions, IkResult, IkSolution, Solver, Task, Unreachable};
+pub use jacobian::{Singularity, SingularityKind};
 pub use rpy::{rotation_from_rpy, rpy_from_rotation};

@@ -1,0 +1,485 @@
+//! Inverse kinematics: the analytic configuration-plane solver where the chain has one, numerical otherwise.
+
+use std::f64::consts::{PI, TAU};
+
+use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, SMatrix, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use crate::assembly::{Assembly, MAX_JOINTS};
+use crate::jacobian::StackJacobian;
+use crate::planes::Candidate;
+
+/// Which solver produced a result.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Solver {
+    /// Closed form by configuration planes.
+    Analytic,
+    /// Damped least squares with restarts.
+    Numeric,
+}
+
+/// The components of the target pose a solver honours.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Task {
+    /// Position and orientation.
+    FullPose,
+    /// Position and the tool axis' pitch in the arm's vertical plane.
+    PositionPitch,
+    /// Position, pitch and roll about the tool axis.
+    PositionPitchRoll,
+}
+
+/// Why no solution was returned.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum Unreachable {
+    /// The position is out of reach; the nearest the arm gets, m.
+    OutOfReach {
+        /// Distance left between flange and target, m.
+        by: f64,
+    },
+    /// A 4- or 5-DOF arm reaches the honoured components but not the
+    /// rest of the orientation.
+    Orientation {
+        /// What the arm honours.
+        task: Task,
+        /// The orientation error left, rad.
+        error: f64,
+        /// The best solutions for the honoured components.
+        nearest: Vec<IkSolution>,
+    },
+    /// The numerical solver did not converge from any start.
+    NoConvergence {
+        /// Best position error, m.
+        position: f64,
+        /// Best orientation error, rad.
+        orientation: f64,
+    },
+}
+
+impl std::fmt::Display for Unreachable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Unreachable::OutOfReach { by } => {
+                write!(f, "out of reach by {:.1} mm; move the target closer to the base", by * 1000.0)
+            }
+            Unreachable::Orientation { task, error, .. } => {
+                let what = match task {
+                    Task::PositionPitch => "a 4-DOF arm honours position and tool pitch only",
+                    Task::PositionPitchRoll => "a 5-DOF arm honours position, tool pitch and roll only",
+                    Task::FullPose => "the orientation cannot be reached",
+                };
+                write!(
+                    f,
+                    "orientation unreachable: {what}, the rest is off by {:.3}°; give an orientation the arm can take",
+                    error.to_degrees()
+                )
+            }
+            Unreachable::NoConvergence { position, orientation } => write!(
+                f,
+                "no solution found (best {:.3} mm, {:.4}° off); the pose is likely out of reach or outside the joint limits",
+                position * 1000.0,
+                orientation.to_degrees()
+            ),
+        }
+    }
+}
+
+/// One joint solution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IkSolution {
+    /// Joint values, rad (m for prismatic joints).
+    pub q: Vec<f64>,
+    /// True when every joint is inside its limits.
+    pub within_limits: bool,
+    /// Flange position error against the target, m.
+    pub position_error: f64,
+    /// Orientation error against the target, rad.
+    pub orientation_error: f64,
+}
+
+/// The answer of an IK call.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IkResult {
+    /// The solver that ran.
+    pub solver: Solver,
+    /// What the solutions honour.
+    pub task: Task,
+    /// Solutions, nearest the seed first; empty when unreachable.
+    pub solutions: Vec<IkSolution>,
+    /// Iterations the numerical solver took (0 for analytic).
+    pub iterations: usize,
+    /// Restarts the numerical solver used.
+    pub restarts: usize,
+    /// Residual of the first solution (position m + orientation rad), or
+    /// of the best attempt when there is none.
+    pub residual: f64,
+    /// Why there is no solution, if there is none.
+    pub unreachable: Option<Unreachable>,
+}
+
+/// Settings of an IK call.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IkOptions {
+    /// Position tolerance, m.
+    pub position_tolerance: f64,
+    /// Orientation tolerance, rad.
+    pub orientation_tolerance: f64,
+    /// Iterations per start of the numerical solver.
+    pub max_iterations: usize,
+    /// Random restarts after the seed.
+    pub max_restarts: usize,
+    /// Seed of the restart generator, so results repeat.
+    pub rng_seed: u64,
+    /// Solutions outside the joint limits are dropped when false.
+    pub keep_outside_limits: bool,
+}
+
+impl Default for IkOptions {
+    fn default() -> IkOptions {
+        IkOptions {
+            position_tolerance: 1e-6,
+            orientation_tolerance: 1e-6,
+            max_iterations: 60,
+            max_restarts: 40,
+            rng_seed: 0x6d6f_6461_726d,
+            keep_outside_limits: true,
+        }
+    }
+}
+
+/// Position and orientation error of a pose against a target.
+fn pose_error(
+    r: &Matrix3<f64>,
+    p: &Vector3<f64>,
+    tr: &Matrix3<f64>,
+    tp: &Vector3<f64>,
+) -> (f64, f64) {
+    let pe = (tp - p).norm();
+    // atan2 of the rotation's sine and cosine parts: exact near 0 and π,
+    // where acos of the trace loses digits or leaves its domain.
+    let m = tr * r.transpose();
+    let s = 0.5
+        * Vector3::new(
+            m[(2, 1)] - m[(1, 2)],
+            m[(0, 2)] - m[(2, 0)],
+            m[(1, 0)] - m[(0, 1)],
+        )
+        .norm();
+    let c = 0.5 * (m.trace() - 1.0);
+    (pe, s.atan2(c))
+}
+
+/// Brings an angle into the joint's range, the copy nearest the seed.
+fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
+    let base = q - TAU * ((q - seed) / TAU).round();
+    let mut best = None::<f64>;
+    for k in -2..=2 {
+        let c = base + TAU * k as f64;
+        if c >= lo - 1e-12
+            && c <= hi + 1e-12
+            && best.is_none_or(|b| (c - seed).abs() < (b - seed).abs())
+        {
+            best = Some(c);
+        }
+    }
+    best.unwrap_or_else(|| (q + PI).rem_euclid(TAU) - PI)
+}
+
+/// SplitMix64: a tiny deterministic generator for restarts.
+struct Restarts(u64);
+
+impl Restarts {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+impl Assembly {
+    /// Every IK solution for the flange pose `target`, nearest `seed` first,
+    /// with the default options. Uses the analytic configuration-plane
+    /// solver when the chain has one, else the numerical solver.
+    pub fn ik(&self, target: &Isometry3<f64>, seed: &[f64]) -> IkResult {
+        self.ik_with(target, seed, &IkOptions::default())
+    }
+
+    /// The name of the solver [`Assembly::ik`] uses for this assembly.
+    pub fn ik_solver(&self) -> Solver {
+        if self.planes.is_some() {
+            Solver::Analytic
+        } else {
+            Solver::Numeric
+        }
+    }
+
+    /// [`Assembly::ik`] with explicit options.
+    pub fn ik_with(&self, target: &Isometry3<f64>, seed: &[f64], opts: &IkOptions) -> IkResult {
+        assert_eq!(seed.len(), self.dof(), "ik needs one seed value per joint");
+        match self.ik_analytic(target, seed, opts) {
+            Some(result) => result,
+            None => self.ik_numeric(target, seed, opts),
+        }
+    }
+
+    /// The analytic solver alone; `None` when the chain has no
+    /// configuration-plane decomposition.
+    pub fn ik_analytic(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &[f64],
+        opts: &IkOptions,
+    ) -> Option<IkResult> {
+        let planes = self.planes.as_ref()?;
+        let n = self.dof();
+        let tr = *target.rotation.to_rotation_matrix().matrix();
+        let tp = target.translation.vector;
+        let mut candidates: Vec<Candidate> = Vec::with_capacity(8);
+        planes.solve(&tr, &tp, seed, &mut candidates);
+        let task = planes.task();
+        let mut solutions: Vec<IkSolution> = Vec::with_capacity(candidates.len());
+        let mut closest = f64::INFINITY;
+        for c in &candidates {
+            let mut q: Vec<f64> = (0..n)
+                .map(|i| {
+                    let j = &self.joints()[i];
+                    fold(c[i], seed[i], j.lower, j.upper)
+                })
+                .collect();
+            if q.iter().any(|v| !v.is_finite()) {
+                continue;
+            }
+            let (r, p) = self.fk_parts(&q);
+            let (pe, re) = pose_error(&r, &p, &tr, &tp);
+            closest = closest.min(pe);
+            // Verified by FK: the position always, the orientation where
+            // the task asks for all of it.
+            if pe > opts.position_tolerance
+                || (task == Task::FullPose && re > opts.orientation_tolerance)
+            {
+                continue;
+            }
+            if solutions
+                .iter()
+                .any(|s| s.q.iter().zip(&q).all(|(a, b)| (a - b).abs() < 1e-9))
+            {
+                continue;
+            }
+            let within_limits = self.within_limits(&q, 1e-12);
+            if !within_limits && !opts.keep_outside_limits {
+                continue;
+            }
+            for v in q.iter_mut() {
+                if *v == 0.0 {
+                    *v = 0.0;
+                }
+            }
+            solutions.push(IkSolution {
+                q,
+                within_limits,
+                position_error: pe,
+                orientation_error: re,
+            });
+        }
+        let dist = |s: &IkSolution| {
+            s.q.iter()
+                .zip(seed)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+        };
+        solutions.sort_by(|a, b| {
+            (!a.within_limits, dist(a))
+                .partial_cmp(&(!b.within_limits, dist(b)))
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
+        let mut unreachable = None;
+        if solutions.is_empty() {
+            unreachable = Some(Unreachable::OutOfReach {
+                by: if closest.is_finite() {
+                    closest
+                } else {
+                    tp.norm()
+                },
+            });
+        } else if task != Task::FullPose {
+            // A reduced arm's candidates all honour its task; only those
+            // that also reach the rest of the orientation solve the pose.
+            let (full, partial): (Vec<_>, Vec<_>) = solutions
+                .into_iter()
+                .partition(|s| s.orientation_error <= opts.orientation_tolerance);
+            solutions = full;
+            if solutions.is_empty() {
+                let mut nearest = partial;
+                nearest.sort_by(|a, b| a.orientation_error.total_cmp(&b.orientation_error));
+                unreachable = Some(Unreachable::Orientation {
+                    task,
+                    error: nearest[0].orientation_error,
+                    nearest,
+                });
+            }
+        }
+        let residual = solutions
+            .first()
+            .map_or(closest, |s| s.position_error + s.orientation_error);
+        Some(IkResult {
+            solver: Solver::Analytic,
+            task,
+            solutions,
+            iterations: 0,
+            restarts: 0,
+            residual,
+            unreachable,
+        })
+    }
+
+    /// The numerical solver alone: damped least squares (Levenberg–
+    /// Marquardt damping) on the 6-D pose error, inside the joint limits,
+    /// from the seed and then from random restarts; for redundant arms a
+    /// null-space pull toward the seed keeps the solution seed-nearest.
+    pub fn ik_numeric(&self, target: &Isometry3<f64>, seed: &[f64], opts: &IkOptions) -> IkResult {
+        let n = self.dof();
+        let tr = *target.rotation.to_rotation_matrix().matrix();
+        let tp = target.translation.vector;
+        let mut rng = Restarts(opts.rng_seed);
+        let mut q = [0.0; MAX_JOINTS];
+        let mut jac = StackJacobian::zeros();
+        let mut iterations = 0;
+        let mut best = (f64::INFINITY, f64::INFINITY);
+        for attempt in 0..=opts.max_restarts {
+            for i in 0..n {
+                let j = &self.joints()[i];
+                q[i] = if attempt == 0 {
+                    seed[i].clamp(j.lower, j.upper)
+                } else {
+                    j.lower + (j.upper - j.lower) * rng.next()
+                };
+            }
+            let mut lambda = 1e-3;
+            let (mut r, mut p) = self.pose_and_jacobian(&q[..n], &mut jac);
+            let mut err = error_twist(&r, &p, &tr, &tp);
+            let mut cost = err.norm_squared();
+            for _ in 0..opts.max_iterations {
+                iterations += 1;
+                let (pe, re) = (err.fixed_rows::<3>(0).norm(), err.fixed_rows::<3>(3).norm());
+                if pe + re < best.0 + best.1 {
+                    best = (pe, re);
+                }
+                if pe <= opts.position_tolerance && re <= opts.orientation_tolerance {
+                    let qv = q[..n].to_vec();
+                    let (pe, re) = pose_error(&r, &p, &tr, &tp);
+                    return IkResult {
+                        solver: Solver::Numeric,
+                        task: Task::FullPose,
+                        solutions: vec![IkSolution {
+                            within_limits: self.within_limits(&qv, 1e-12),
+                            q: qv,
+                            position_error: pe,
+                            orientation_error: re,
+                        }],
+                        iterations,
+                        restarts: attempt,
+                        residual: pe + re,
+                        unreachable: None,
+                    };
+                }
+                let dq = self.dls_step(&jac, &err, lambda, &q[..n], seed);
+                let mut trial = q;
+                for i in 0..n {
+                    let j = &self.joints()[i];
+                    let v = q[i] + dq[i];
+                    trial[i] = if j.kind.is_revolute() && j.upper - j.lower >= TAU - 1e-9 {
+                        fold(v, v, j.lower, j.upper)
+                    } else {
+                        v.clamp(j.lower, j.upper)
+                    };
+                }
+                let mut tjac = StackJacobian::zeros();
+                let (r2, p2) = self.pose_and_jacobian(&trial[..n], &mut tjac);
+                let e2 = error_twist(&r2, &p2, &tr, &tp);
+                let c2 = e2.norm_squared();
+                if c2 < cost {
+                    q = trial;
+                    jac = tjac;
+                    r = r2;
+                    p = p2;
+                    err = e2;
+                    cost = c2;
+                    lambda = (lambda * 0.3).max(1e-9);
+                } else {
+                    lambda *= 10.0;
+                    if lambda > 1e3 {
+                        break;
+                    }
+                }
+            }
+        }
+        IkResult {
+            solver: Solver::Numeric,
+            task: Task::FullPose,
+            solutions: Vec::new(),
+            iterations,
+            restarts: opts.max_restarts,
+            residual: best.0 + best.1,
+            unreachable: Some(Unreachable::NoConvergence {
+                position: best.0,
+                orientation: best.1,
+            }),
+        }
+    }
+
+    /// One damped least-squares step `Jᵀ·(J·Jᵀ + λ·I)⁻¹·e`, plus for
+    /// redundant arms the pull toward the seed projected into the null space.
+    fn dls_step(
+        &self,
+        jac: &StackJacobian,
+        err: &Vector6<f64>,
+        lambda: f64,
+        q: &[f64],
+        seed: &[f64],
+    ) -> [f64; MAX_JOINTS] {
+        let n = self.dof();
+        let mut a: Matrix6<f64> = jac * jac.transpose();
+        let scale = a.trace() / 6.0;
+        for k in 0..6 {
+            a[(k, k)] += lambda * scale.max(1e-9);
+        }
+        let mut out = [0.0; MAX_JOINTS];
+        let Some(chol) = a.cholesky() else {
+            return out;
+        };
+        let y = chol.solve(err);
+        let mut dq: SMatrix<f64, MAX_JOINTS, 1> = jac.transpose() * y;
+        if n > 6 {
+            // Null-space pull: z − J⁺·J·z with J⁺ = Jᵀ·(J·Jᵀ + λI)⁻¹.
+            let mut z = SMatrix::<f64, MAX_JOINTS, 1>::zeros();
+            for i in 0..n {
+                z[i] = 0.2 * (seed[i] - q[i]);
+            }
+            let jz = jac * z;
+            let back = jac.transpose() * chol.solve(&jz);
+            dq += z - back;
+        }
+        for i in 0..n {
+            out[i] = dq[i];
+        }
+        out
+    }
+}
+
+/// The 6-D error from pose to target: position, then the rotation vector.
+#[inline]
+fn error_twist(
+    r: &Matrix3<f64>,
+    p: &Vector3<f64>,
+    tr: &Matrix3<f64>,
+    tp: &Vector3<f64>,
+) -> Vector6<f64> {
+    let dp = tp - p;
+    let w = Rotation3::from_matrix_unchecked(tr * r.transpose()).scaled_axis();
+    Vector6::new(dp.x, dp.y, dp.z, w.x, w.y, w.z)
+}

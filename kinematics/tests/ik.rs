@@ -1,0 +1,176 @@
+//! Inverse kinematics held to the paper's test: solve, substitute back into FK, on many poses.
+
+use std::f64::consts::{FRAC_PI_2, PI};
+
+use kinematics::{Assembly, IkOptions, Solver, Task, Unreachable};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn random_q(arm: &Assembly, rng: &mut ChaCha8Rng) -> Vec<f64> {
+    arm.joints()
+        .iter()
+        .map(|j| rng.random_range(j.lower..j.upper))
+        .collect()
+}
+
+#[test]
+fn paper_arm_returns_every_solution_verified_and_ordered() {
+    let arm = Assembly::builtin("paper-6dof").unwrap();
+    assert_eq!(arm.ik_solver(), Solver::Analytic);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut eight = 0;
+    for _ in 0..2000 {
+        let q = random_q(&arm, &mut rng);
+        let target = arm.fk(&q);
+        let seed = vec![0.0; 6];
+        let res = arm.ik(&target, &seed);
+        assert_eq!(res.solver, Solver::Analytic);
+        assert!(res.unreachable.is_none(), "{q:?}: {:?}", res.unreachable);
+        assert!(!res.solutions.is_empty() && res.solutions.len() <= 8);
+        if res.solutions.len() == 8 {
+            eight += 1;
+        }
+        // The generating configuration is one of them.
+        assert!(res
+            .solutions
+            .iter()
+            .any(|s| s.q.iter().zip(&q).all(|(a, b)| {
+                let d = (a - b).rem_euclid(2.0 * PI);
+                d.min(2.0 * PI - d) < 1e-6
+            })));
+        let mut last = -1.0;
+        for s in &res.solutions {
+            let x = arm.fk(&s.q);
+            assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
+            assert!(x.rotation.angle_to(&target.rotation) < 1e-6);
+            assert!(s.q.iter().all(|v| v.is_finite()));
+            assert!(s.within_limits);
+            let d: f64 = s.q.iter().zip(&seed).map(|(a, b)| (a - b) * (a - b)).sum();
+            assert!(d >= last);
+            last = d;
+        }
+    }
+    assert!(eight > 1000, "only {eight} poses gave 8 solutions");
+}
+
+#[test]
+fn singular_poses_give_defined_continuous_choices() {
+    let arm = Assembly::builtin("paper-6dof").unwrap();
+    // θ5 = 0: only θ4 + θ6 is defined; the seed's θ4 is kept.
+    let q = [0.3, -0.9, 1.2, 0.7, 0.0, -0.4];
+    let seed = [0.0, -0.8, 1.0, 0.5, 0.2, 0.0];
+    let res = arm.ik(&arm.fk(&q), &seed);
+    assert!(!res.solutions.is_empty());
+    for s in &res.solutions {
+        assert!(s.q.iter().all(|v| v.is_finite()));
+        assert!(s.position_error < 1e-9 && s.orientation_error < 1e-6);
+    }
+    assert!(
+        (res.solutions[0].q[3] - 0.5).abs() < 1e-9,
+        "{:?}",
+        res.solutions[0].q
+    );
+    // Wrist centre on the base axis (arm straight up): the seed's θ1 is kept.
+    let up = [0.0, -FRAC_PI_2, FRAC_PI_2, 0.0, 0.6, 0.0];
+    let seed = [0.25, -1.5, 1.5, 0.0, 0.5, 0.0];
+    let res = arm.ik(&arm.fk(&up), &seed);
+    assert!(!res.solutions.is_empty());
+    assert!(
+        (res.solutions[0].q[0] - 0.25).abs() < 1e-9,
+        "{:?}",
+        res.solutions[0].q
+    );
+    for s in &res.solutions {
+        assert!(s.q.iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn out_of_reach_says_by_how_much() {
+    let arm = Assembly::builtin("paper-6dof").unwrap();
+    let target = nalgebra::Isometry3::translation(0.0, 0.0, 1.2);
+    let res = arm.ik(&target, &[0.0; 6]);
+    assert!(res.solutions.is_empty());
+    match res.unreachable {
+        Some(Unreachable::OutOfReach { by }) => assert!((by - 0.25).abs() < 1e-6, "{by}"),
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn reduced_arms_solve_their_task_and_say_the_rest() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for (name, task) in [
+        ("ref-4dof", Task::PositionPitch),
+        ("ref-5dof", Task::PositionPitchRoll),
+    ] {
+        let arm = Assembly::builtin(name).unwrap();
+        assert_eq!(arm.ik_solver(), Solver::Analytic);
+        for _ in 0..500 {
+            let q = random_q(&arm, &mut rng);
+            let target = arm.fk(&q);
+            let res = arm.ik(&target, &vec![0.0; arm.dof()]);
+            assert_eq!(res.task, task);
+            assert!(
+                res.unreachable.is_none(),
+                "{name} {q:?} {:?}",
+                res.unreachable
+            );
+            assert!((1..=4).contains(&res.solutions.len()));
+            for s in &res.solutions {
+                assert!(s.position_error < 1e-9 && s.orientation_error < 1e-6);
+            }
+            // Tilt the target about its own tool axis' normal in a way the
+            // arm cannot follow: a yaw out of the arm's plane.
+            let twisted = target
+                * nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), 0.3);
+            let res = arm.ik(&twisted, &vec![0.0; arm.dof()]);
+            if name == "ref-4dof" {
+                match &res.unreachable {
+                    Some(Unreachable::Orientation { error, nearest, .. }) => {
+                        assert!(*error > 1e-3);
+                        assert!(nearest.iter().all(|s| s.position_error < 1e-9));
+                    }
+                    other => panic!("{other:?}"),
+                }
+                assert!(res.solutions.is_empty());
+            }
+        }
+    }
+}
+
+#[test]
+fn numeric_solver_runs_where_no_planes_apply() {
+    let arm = Assembly::builtin("ref-7dof").unwrap();
+    assert_eq!(arm.ik_solver(), Solver::Numeric);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let seed = vec![0.0; 7];
+    let mut ok = 0;
+    for _ in 0..300 {
+        let q = random_q(&arm, &mut rng);
+        let res = arm.ik(&arm.fk(&q), &seed);
+        assert_eq!(res.solver, Solver::Numeric);
+        if let Some(s) = res.solutions.first() {
+            ok += 1;
+            assert!(s.position_error <= 1e-6 && s.orientation_error <= 1e-6);
+            assert!(s.within_limits);
+            assert!(res.iterations > 0);
+        }
+    }
+    assert!(ok >= 299, "{ok}/300");
+}
+
+#[test]
+fn numeric_solver_agrees_with_analytic_on_the_paper_arm() {
+    let arm = Assembly::builtin("paper-6dof").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let opts = IkOptions::default();
+    for _ in 0..200 {
+        let q = random_q(&arm, &mut rng);
+        let target = arm.fk(&q);
+        let res = arm.ik_numeric(&target, &[0.0; 6], &opts);
+        let s = res.solutions.first().expect("numeric solution");
+        let x = arm.fk(&s.q);
+        assert!((x.translation.vector - target.translation.vector).norm() <= 1e-6);
+    }
+}
