@@ -1,0 +1,892 @@
+//! The bus cycle's update step: from the master's setpoints and the drives' last PDOs to RPDO1s and the feedback block.
+//!
+//! This is a pure state machine: no I/O, no clock, no allocation. The async
+//! wrapper in `master` reads the inputs, calls [`Cycle::update`] once per bus
+//! cycle and writes the outputs.
+//!
+//! Safety rules it enforces: a trip (master watchdog, lost drive, drive fault,
+//! emergency stop, joint-count mismatch) quick-stops every drive and latches
+//! its fault code until a fault-reset rising edge; motion needs a fresh
+//! rising edge of the enable bit after any trip and after any drive restart.
+
+use proto::canopen::{counts_to_rad, rad_to_counts, Cia402State, Controlword, Rpdo1, Statusword};
+use proto::canopen::{Tpdo1, Tpdo2};
+use proto::modbus::{
+    from_micro, to_micro, CommandWord, FaultCode, Feedback, JointFeedback, Setpoints, StatusWord,
+    MAX_JOINTS,
+};
+
+use crate::bus_load::BusLoad;
+
+/// Cycles without a TPDO1 after which a drive counts as lost.
+pub const SILENT_CYCLES: u32 = 5;
+/// Heartbeat age after which a drive counts as lost, ms.
+pub const HEARTBEAT_TIMEOUT_MS: u32 = 300;
+/// A TPDO2 older than this many cycles is not used for velocity; positions are differenced instead.
+pub const TPDO2_STALE_CYCLES: u32 = 20;
+
+/// Where the boot of the bus stands, as the cycle sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BootPhase {
+    /// Resetting, waiting for boot-ups, reading identities or configuring.
+    #[default]
+    Booting,
+    /// Every expected drive was configured and started.
+    Running,
+    /// Boot found something that will not go away by retrying (e.g. the wrong module).
+    Failed(FaultCode),
+}
+
+/// What the cycle knows of one node at the start of a cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NodeInput {
+    /// The node was configured and started by the boot; only started nodes are supervised.
+    pub started: bool,
+    /// Boot-ups seen from the node; a change means the drive restarted.
+    pub boot_count: u32,
+    /// TPDO1 received since the previous cycle (the latest, if several).
+    pub tpdo1: Option<Tpdo1>,
+    /// TPDO2 received since the previous cycle.
+    pub tpdo2: Option<Tpdo2>,
+    /// EMCY error code received since the previous cycle (0 is an error reset).
+    pub emcy: Option<u16>,
+    /// Age of the node's last heartbeat in ms; `None` if none was seen since it started.
+    pub heartbeat_age_ms: Option<u32>,
+    /// Rated torque read from 0x6076 at boot, mN·m.
+    pub rated_torque_mnm: u32,
+}
+
+/// Everything the update step reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CycleInput {
+    /// The master's setpoints as last written over Modbus.
+    pub setpoints: Setpoints,
+    /// Where the boot stands.
+    pub boot: BootPhase,
+    /// Nodes that answered the boot.
+    pub joints_found: u16,
+    /// Per node, index = joint.
+    pub nodes: [NodeInput; MAX_JOINTS],
+    /// Bits of every frame seen on the bus since the previous cycle.
+    pub bus_bits: u64,
+}
+
+/// Everything the update step writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CycleOutput {
+    /// RPDO1 per node, valid for the first `dof` joints.
+    pub rpdo: [Rpdo1; MAX_JOINTS],
+    /// Whether to send each RPDO1 (only to started nodes).
+    pub send: [bool; MAX_JOINTS],
+    /// The feedback block for the master.
+    pub feedback: Feedback,
+}
+
+/// The cycle's memory of one drive.
+#[derive(Debug, Clone, Copy)]
+struct NodeState {
+    /// Last TPDO1 received; `None` until the first one after a (re)start.
+    tpdo1: Option<Tpdo1>,
+    /// Power state of the previous cycle, to act on transitions only.
+    prev_state: Option<Cia402State>,
+    /// Cycles since the last TPDO1, for the lost-drive check.
+    silent: u32,
+    /// Last velocity from TPDO2, counts/s.
+    tpdo2_velocity: i32,
+    /// Cycles since the last TPDO2.
+    tpdo2_age: u32,
+    /// Position of the previous cycle, to difference a velocity when TPDO2 is stale.
+    prev_position: Option<i32>,
+    /// Last EMCY code (0 none), shown in the joint's drive error register.
+    error_code: u16,
+    /// Target of mode 0 (hold): the position latched when the drive became enabled, then the last commanded.
+    hold_target: i32,
+    /// Boot count seen last cycle, to notice a restart.
+    boot_count: u32,
+    /// Whether the drive is currently lost (silent or heartbeat too old).
+    lost: bool,
+    /// Send a fault reset (controlword bit 7) this cycle.
+    reset_pulse: bool,
+    /// The drive is in Operation enabled and `hold_target` was latched on entering it.
+    following: bool,
+}
+
+impl Default for NodeState {
+    fn default() -> Self {
+        Self {
+            tpdo1: None,
+            prev_state: None,
+            silent: 0,
+            tpdo2_velocity: 0,
+            // No TPDO2 yet: velocities are differenced until one arrives.
+            tpdo2_age: u32::MAX,
+            prev_position: None,
+            error_code: 0,
+            hold_target: 0,
+            boot_count: 0,
+            lost: false,
+            reset_pulse: false,
+            following: false,
+        }
+    }
+}
+
+/// The update step of the bus cycle and its supervision state.
+#[derive(Debug, Clone)]
+pub struct Cycle {
+    /// Joints of the expected assembly, and so nodes on the bus.
+    dof: usize,
+    /// Bus cycle, µs, for differenced velocities and the bus load.
+    period_us: u32,
+    /// Cycles the master's sequence may stay unchanged while a drive is enabled.
+    watchdog_cycles: u32,
+    /// Command word of the previous cycle, for edges. Starts with enable set so
+    /// that an enable bit already high when motion-ctrl starts is not an edge.
+    prev_command: CommandWord,
+    /// Sequence of the previous cycle.
+    last_sequence: u16,
+    /// Consecutive cycles the sequence has not changed.
+    frozen: u32,
+    /// The latched fault (first cause wins), cleared by a fault-reset rising edge.
+    fault: FaultCode,
+    /// Joint that caused the latched fault, where one did.
+    fault_joint: Option<usize>,
+    /// A trip is latched: every drive is commanded to quick stop.
+    tripped: bool,
+    /// Quick stop was commanded in the previous cycle, so a drive entering
+    /// Quick stop active now is obeying us, not stopping on its own.
+    quick_stop_sent: bool,
+    /// The master watchdog caused the latched trip (status bit 4).
+    watchdog_tripped: bool,
+    /// The master enabled after the last trip or restart: drives may be walked to Operation enabled.
+    enable_latch: bool,
+    /// Cycles run (wraps), shown in feedback register 3.
+    counter: u16,
+    /// Per node.
+    nodes: [NodeState; MAX_JOINTS],
+    /// Bus load window.
+    load: BusLoad,
+}
+
+impl Cycle {
+    /// A cycle for `dof` drives at `period_us`, tripping after `watchdog_cycles` frozen sequences.
+    pub fn new(dof: usize, period_us: u32, watchdog_cycles: u32) -> Self {
+        Self {
+            dof: dof.min(MAX_JOINTS),
+            period_us: period_us.max(1),
+            watchdog_cycles: watchdog_cycles.max(1),
+            prev_command: CommandWord(CommandWord::ENABLE),
+            last_sequence: 0,
+            frozen: 0,
+            fault: FaultCode::None,
+            fault_joint: None,
+            tripped: false,
+            quick_stop_sent: false,
+            watchdog_tripped: false,
+            enable_latch: false,
+            counter: 0,
+            nodes: [NodeState::default(); MAX_JOINTS],
+            load: BusLoad::new(period_us),
+        }
+    }
+
+    /// The latched fault.
+    pub fn fault(&self) -> FaultCode {
+        self.fault
+    }
+
+    /// The joint the latched fault names, if any.
+    pub fn fault_joint(&self) -> Option<usize> {
+        self.fault_joint
+    }
+
+    /// Whether the master's enable is in force (drives may be walked to Operation enabled).
+    pub fn enabled(&self) -> bool {
+        self.enable_latch
+    }
+
+    /// Whether a drive is lost.
+    pub fn lost(&self, joint: usize) -> bool {
+        self.nodes.get(joint).is_some_and(|n| n.lost)
+    }
+
+    /// Bus load over the window, as a fraction of capacity.
+    pub fn bus_load(&self) -> f64 {
+        self.load.fraction()
+    }
+
+    /// Latches a trip: the first cause's code is kept; every drive quick stops.
+    fn trip(&mut self, code: FaultCode, joint: Option<usize>) {
+        if self.fault == FaultCode::None {
+            self.fault = code;
+            self.fault_joint = joint;
+        }
+        self.tripped = true;
+        self.enable_latch = false;
+        if code == FaultCode::MasterWatchdog {
+            self.watchdog_tripped = true;
+        }
+    }
+
+    /// One bus cycle: reads `input`, writes `out`.
+    pub fn update(&mut self, input: &CycleInput, out: &mut CycleOutput) {
+        self.counter = self.counter.wrapping_add(1);
+        self.load.push(input.bus_bits);
+        let sp = &input.setpoints;
+        let cmd = sp.command;
+        let enable_rise =
+            cmd.has(CommandWord::ENABLE) && !self.prev_command.has(CommandWord::ENABLE);
+        let reset_rise =
+            cmd.has(CommandWord::FAULT_RESET) && !self.prev_command.has(CommandWord::FAULT_RESET);
+        self.prev_command = cmd;
+
+        // A fault reset clears the latch; conditions that still hold latch again below.
+        if reset_rise {
+            self.fault = FaultCode::None;
+            self.fault_joint = None;
+            self.tripped = false;
+            self.watchdog_tripped = false;
+            for n in self.nodes.iter_mut().take(self.dof) {
+                let in_fault = n.tpdo1.is_some_and(|t| {
+                    matches!(
+                        Statusword(t.statusword).state(),
+                        Cia402State::Fault | Cia402State::FaultReactionActive
+                    )
+                });
+                n.reset_pulse = in_fault;
+            }
+        }
+
+        if let BootPhase::Failed(code) = input.boot {
+            self.trip(code, None);
+        }
+
+        if cmd.has(CommandWord::QUICK_STOP) {
+            self.trip(FaultCode::EmergencyStop, None);
+        }
+
+        self.ingest_nodes(input);
+
+        if !cmd.has(CommandWord::ENABLE) {
+            self.enable_latch = false;
+        }
+
+        let bus_ok = self.bus_ok(input);
+        let count_matches = usize::from(sp.joint_count) == self.dof;
+        if enable_rise && !cmd.has(CommandWord::QUICK_STOP) {
+            if !count_matches {
+                self.trip(FaultCode::JointCountMismatch, None);
+            } else if self.fault == FaultCode::None && bus_ok {
+                self.enable_latch = true;
+            }
+        }
+        if self.enable_latch && !count_matches {
+            self.trip(FaultCode::JointCountMismatch, None);
+        }
+
+        // Master watchdog: the sequence must change every cycle while a drive is enabled.
+        if sp.sequence != self.last_sequence {
+            self.last_sequence = sp.sequence;
+            self.frozen = 0;
+        } else {
+            self.frozen = self.frozen.saturating_add(1);
+        }
+        if self.frozen >= self.watchdog_cycles && (self.enable_latch || self.any_enabled()) {
+            self.trip(FaultCode::MasterWatchdog, None);
+        }
+
+        self.command_drives(sp, out);
+        self.quick_stop_sent = self.tripped;
+        self.publish(input, bus_ok, out);
+    }
+
+    /// Takes in each node's PDOs, EMCYs and heartbeat age; trips on loss, faults and restarts.
+    fn ingest_nodes(&mut self, input: &CycleInput) {
+        for j in 0..self.dof {
+            let inp = &input.nodes[j];
+            let n = &mut self.nodes[j];
+            if inp.boot_count != n.boot_count {
+                // The drive restarted: it forgot its state, so forget ours; it is
+                // only enabled again after the master's next enable edge.
+                let was_moving = n.tpdo1.is_some_and(|t| {
+                    Statusword(t.statusword).state() == Cia402State::OperationEnabled
+                });
+                *n = NodeState {
+                    boot_count: inp.boot_count,
+                    ..NodeState::default()
+                };
+                self.enable_latch = false;
+                if was_moving {
+                    self.trip(FaultCode::DriveLost, Some(j));
+                }
+                continue;
+            }
+            if !inp.started {
+                n.silent = 0;
+                n.lost = false;
+                continue;
+            }
+            match inp.tpdo1 {
+                Some(t) => {
+                    n.tpdo1 = Some(t);
+                    n.silent = 0;
+                }
+                None => n.silent = n.silent.saturating_add(1),
+            }
+            match inp.tpdo2 {
+                Some(t) => {
+                    n.tpdo2_velocity = t.velocity_actual;
+                    n.tpdo2_age = 0;
+                    if t.error_code != 0 {
+                        n.error_code = t.error_code;
+                    }
+                }
+                None => n.tpdo2_age = n.tpdo2_age.saturating_add(1),
+            }
+            if let Some(code) = inp.emcy {
+                n.error_code = code;
+            }
+            let hb_old = inp
+                .heartbeat_age_ms
+                .is_some_and(|a| a > HEARTBEAT_TIMEOUT_MS);
+            n.lost = n.silent >= SILENT_CYCLES || hb_old;
+            let state = n.tpdo1.map(|t| Statusword(t.statusword).state());
+            let prev = n.prev_state;
+            n.prev_state = state;
+            let lost = n.lost;
+            if lost {
+                self.trip(FaultCode::DriveLost, Some(j));
+                continue;
+            }
+            let entered = |s: Cia402State| state == Some(s) && prev != Some(s);
+            if entered(Cia402State::Fault) || entered(Cia402State::FaultReactionActive) {
+                self.trip(FaultCode::DriveFault, Some(j));
+            } else if entered(Cia402State::QuickStopActive) && !self.quick_stop_sent {
+                // The drive stopped by itself (its own watchdog, a limit): treat as its fault.
+                self.trip(FaultCode::DriveFault, Some(j));
+            }
+        }
+    }
+
+    fn any_enabled(&self) -> bool {
+        self.nodes[..self.dof].iter().any(|n| {
+            n.tpdo1
+                .is_some_and(|t| Statusword(t.statusword).state() == Cia402State::OperationEnabled)
+        })
+    }
+
+    fn bus_ok(&self, input: &CycleInput) -> bool {
+        self.dof > 0
+            && input.boot == BootPhase::Running
+            && input.nodes[..self.dof].iter().all(|n| n.started)
+            && self.nodes[..self.dof]
+                .iter()
+                .all(|n| !n.lost && n.tpdo1.is_some())
+    }
+
+    /// Chooses each drive's controlword and target.
+    fn command_drives(&mut self, sp: &Setpoints, out: &mut CycleOutput) {
+        let follow = sp.mode == 1 && !sp.command.has(CommandWord::HALT);
+        for j in 0..MAX_JOINTS {
+            out.send[j] = false;
+        }
+        for j in 0..self.dof {
+            let n = &mut self.nodes[j];
+            let Some(t) = n.tpdo1 else {
+                continue;
+            };
+            let state = Statusword(t.statusword).state();
+            let actual = t.position_actual;
+            let controlword = if self.tripped {
+                Controlword::QUICK_STOP_CMD
+            } else if n.reset_pulse {
+                n.reset_pulse = false;
+                Controlword::FAULT_RESET_CMD
+            } else if !self.enable_latch {
+                match state {
+                    // Leaving quick stop active takes Disable voltage (CiA 402 transition 12).
+                    Cia402State::QuickStopActive | Cia402State::Fault => {
+                        Controlword::DISABLE_VOLTAGE
+                    }
+                    _ => Controlword::SHUTDOWN,
+                }
+            } else {
+                match state {
+                    Cia402State::SwitchOnDisabled | Cia402State::NotReadyToSwitchOn => {
+                        Controlword::SHUTDOWN
+                    }
+                    Cia402State::ReadyToSwitchOn => Controlword::SWITCH_ON_CMD,
+                    Cia402State::SwitchedOn | Cia402State::OperationEnabled => {
+                        Controlword::ENABLE_OPERATION_CMD
+                    }
+                    Cia402State::QuickStopActive
+                    | Cia402State::FaultReactionActive
+                    | Cia402State::Fault => Controlword::DISABLE_VOLTAGE,
+                }
+            };
+            let target = if state == Cia402State::OperationEnabled {
+                if !n.following {
+                    // Entering Operation enabled: hold where the drive is, as the drive itself does.
+                    n.hold_target = actual;
+                    n.following = true;
+                }
+                if follow && self.enable_latch && !self.tripped {
+                    n.hold_target = rad_to_counts(from_micro(sp.target[j]));
+                }
+                n.hold_target
+            } else {
+                // Not following: the target tracks the actual position so that
+                // nothing stale can cause a jump when the drive is enabled.
+                n.following = false;
+                n.hold_target = actual;
+                actual
+            };
+            out.rpdo[j] = Rpdo1 {
+                controlword: controlword.0,
+                target_position: target,
+            };
+            out.send[j] = true;
+        }
+    }
+
+    /// Builds the feedback block.
+    fn publish(&mut self, input: &CycleInput, bus_ok: bool, out: &mut CycleOutput) {
+        let period_s = f64::from(self.period_us) * 1e-6;
+        let mut all_enabled = self.dof > 0;
+        let mut any_enabled = false;
+        let mut all_reached = self.dof > 0;
+        let mut any_quick_stop = false;
+        let mut joints = [JointFeedback::default(); MAX_JOINTS];
+        for (j, jf) in joints.iter_mut().enumerate().take(self.dof) {
+            let n = &mut self.nodes[j];
+            let Some(t) = n.tpdo1 else {
+                all_enabled = false;
+                all_reached = false;
+                n.prev_position = None;
+                continue;
+            };
+            let sw = Statusword(t.statusword);
+            let state = sw.state();
+            all_enabled &= state == Cia402State::OperationEnabled;
+            any_enabled |= state == Cia402State::OperationEnabled;
+            any_quick_stop |= state == Cia402State::QuickStopActive;
+            all_reached &= t.statusword & Statusword::TARGET_REACHED != 0;
+            let velocity_counts = if n.tpdo2_age <= TPDO2_STALE_CYCLES {
+                f64::from(n.tpdo2_velocity)
+            } else {
+                n.prev_position.map_or(0.0, |p| {
+                    f64::from(t.position_actual.wrapping_sub(p)) / period_s
+                })
+            };
+            n.prev_position = Some(t.position_actual);
+            let torque =
+                i64::from(t.torque_actual) * i64::from(input.nodes[j].rated_torque_mnm) / 1000;
+            *jf = JointFeedback {
+                position: to_micro(counts_to_rad(t.position_actual)),
+                velocity: to_micro(
+                    velocity_counts * std::f64::consts::TAU / proto::canopen::COUNTS_PER_REV as f64,
+                ),
+                torque: torque.clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32,
+                drive_status: t.statusword,
+                drive_error: n.error_code,
+            };
+        }
+        let mut status = 0;
+        let mut set = |bit: u16, on: bool| {
+            if on {
+                status |= bit;
+            }
+        };
+        set(StatusWord::ALL_ENABLED, all_enabled);
+        set(StatusWord::FAULT, self.fault != FaultCode::None);
+        set(
+            StatusWord::QUICK_STOP,
+            self.tripped || input.setpoints.command.has(CommandWord::QUICK_STOP) || any_quick_stop,
+        );
+        set(StatusWord::BUS_OK, bus_ok);
+        set(StatusWord::WATCHDOG, self.watchdog_tripped);
+        set(StatusWord::TARGET_REACHED, all_reached);
+        set(StatusWord::BRAKES_ENGAGED, !any_enabled);
+        out.feedback = Feedback {
+            status: StatusWord(status),
+            fault: self.fault as u16,
+            last_sequence: self.last_sequence,
+            cycle: self.counter,
+            joints_found: input.joints_found,
+            bus_load: self.load.per_mille(),
+            joints,
+        };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A drive reduced to its CiA 402 power state, stepping on each controlword as the profile says.
+    #[derive(Clone, Copy)]
+    struct TestDrive {
+        state: Cia402State,
+        position: i32,
+    }
+
+    impl TestDrive {
+        fn apply(&mut self, rpdo: Rpdo1) {
+            use proto::canopen::DeviceCommand as C;
+            use Cia402State as S;
+            let cmd = Controlword(rpdo.controlword).command();
+            self.state = match (self.state, cmd) {
+                (S::Fault, C::FaultReset) => S::SwitchOnDisabled,
+                (S::Fault, _) => S::Fault,
+                (_, C::DisableVoltage) => S::SwitchOnDisabled,
+                (S::OperationEnabled, C::QuickStop) => S::QuickStopActive,
+                (S::QuickStopActive, _) => S::QuickStopActive,
+                (_, C::QuickStop) => S::SwitchOnDisabled,
+                (S::SwitchOnDisabled | S::SwitchedOn | S::OperationEnabled, C::Shutdown) => {
+                    S::ReadyToSwitchOn
+                }
+                (S::ReadyToSwitchOn, C::SwitchOn) => S::SwitchedOn,
+                (S::OperationEnabled, C::SwitchOn) => S::SwitchedOn,
+                (S::SwitchedOn, C::EnableOperation) => S::OperationEnabled,
+                (s, _) => s,
+            };
+            if self.state == S::OperationEnabled {
+                self.position = rpdo.target_position;
+            }
+        }
+
+        fn tpdo1(&self) -> Tpdo1 {
+            Tpdo1 {
+                statusword: self.state.status_bits() | Statusword::REMOTE,
+                position_actual: self.position,
+                torque_actual: 100,
+            }
+        }
+    }
+
+    struct Rig {
+        cycle: Cycle,
+        drives: Vec<TestDrive>,
+        input: CycleInput,
+        out: CycleOutput,
+        silent: Vec<bool>,
+    }
+
+    impl Rig {
+        fn new(dof: usize) -> Self {
+            let mut input = CycleInput {
+                boot: BootPhase::Running,
+                joints_found: dof as u16,
+                ..Default::default()
+            };
+            input.setpoints.joint_count = dof as u16;
+            for n in input.nodes.iter_mut().take(dof) {
+                n.started = true;
+                n.rated_torque_mnm = 40_000;
+                n.heartbeat_age_ms = Some(10);
+            }
+            Self {
+                cycle: Cycle::new(dof, 2000, 3),
+                drives: vec![
+                    TestDrive {
+                        state: Cia402State::SwitchOnDisabled,
+                        position: 1000,
+                    };
+                    dof
+                ],
+                input,
+                out: CycleOutput::default(),
+                silent: vec![false; dof],
+            }
+        }
+
+        /// One cycle: TPDOs from the drives' current state, update, RPDOs applied at the next SYNC.
+        fn step(&mut self) {
+            self.input.setpoints.sequence = self.input.setpoints.sequence.wrapping_add(1);
+            self.step_frozen();
+        }
+
+        /// A cycle in which the master's sequence does not change.
+        fn step_frozen(&mut self) {
+            for (j, d) in self.drives.iter().enumerate() {
+                self.input.nodes[j].tpdo1 = (!self.silent[j]).then(|| d.tpdo1());
+            }
+            self.cycle.update(&self.input, &mut self.out);
+            for (j, d) in self.drives.iter_mut().enumerate() {
+                if self.out.send[j] && !self.silent[j] {
+                    d.apply(self.out.rpdo[j]);
+                }
+            }
+        }
+
+        fn command(&mut self, bits: u16) {
+            self.input.setpoints.command = CommandWord(bits);
+        }
+
+        fn status(&self) -> StatusWord {
+            self.out.feedback.status
+        }
+
+        fn enable(&mut self) {
+            self.command(0);
+            self.step();
+            self.command(CommandWord::ENABLE);
+            for _ in 0..5 {
+                self.step();
+            }
+        }
+    }
+
+    #[test]
+    fn enable_walks_the_power_state_machine() {
+        let mut r = Rig::new(2);
+        r.step();
+        assert!(r.status().has(StatusWord::BUS_OK));
+        assert!(r.status().has(StatusWord::BRAKES_ENGAGED));
+        assert_eq!(r.out.rpdo[0].controlword, 0x06, "idle drives get Shutdown");
+        r.command(CommandWord::ENABLE);
+        let mut words = Vec::new();
+        for _ in 0..4 {
+            r.step();
+            words.push(r.out.rpdo[0].controlword);
+        }
+        assert_eq!(words, vec![0x07, 0x0F, 0x0F, 0x0F]);
+        assert!(r
+            .drives
+            .iter()
+            .all(|d| d.state == Cia402State::OperationEnabled));
+        assert!(r.status().has(StatusWord::ALL_ENABLED));
+        assert!(!r.status().has(StatusWord::BRAKES_ENGAGED));
+        assert_eq!(r.out.feedback.fault, 0);
+        // Clearing enable is Shutdown: power stage off, brakes engage.
+        r.command(0);
+        r.step();
+        assert_eq!(r.out.rpdo[1].controlword, 0x06);
+        r.step();
+        assert!(r.status().has(StatusWord::BRAKES_ENGAGED));
+    }
+
+    #[test]
+    fn an_enable_bit_high_at_start_is_not_an_edge() {
+        let mut r = Rig::new(1);
+        r.command(CommandWord::ENABLE);
+        for _ in 0..5 {
+            r.step();
+        }
+        assert_eq!(r.drives[0].state, Cia402State::ReadyToSwitchOn);
+        assert!(!r.cycle.enabled());
+    }
+
+    #[test]
+    fn mode_1_follows_the_master_and_mode_0_holds() {
+        let mut r = Rig::new(1);
+        r.enable();
+        assert_eq!(
+            r.drives[0].position, 1000,
+            "enabling holds the actual position"
+        );
+        r.input.setpoints.mode = 1;
+        r.input.setpoints.target[0] = 100_000; // 0.1 rad
+        r.step();
+        assert_eq!(r.out.rpdo[0].target_position, rad_to_counts(0.1));
+        r.step();
+        let fb = r.out.feedback.joints[0];
+        assert!((fb.position - 100_000).abs() <= 12, "{}", fb.position);
+        assert_eq!(fb.torque, 4_000, "100 per mille of 40 N·m");
+        r.input.setpoints.mode = 0;
+        r.input.setpoints.target[0] = -500_000;
+        r.step();
+        assert_eq!(
+            r.out.rpdo[0].target_position,
+            rad_to_counts(0.1),
+            "hold keeps the last commanded"
+        );
+    }
+
+    #[test]
+    fn frozen_sequence_trips_the_watchdog_and_latches() {
+        let mut r = Rig::new(2);
+        r.enable();
+        r.step_frozen();
+        r.step_frozen();
+        assert_eq!(r.out.feedback.fault, 0, "two frozen cycles are tolerated");
+        r.step_frozen();
+        assert_eq!(r.out.feedback.fault, FaultCode::MasterWatchdog as u16);
+        assert!(r.status().has(StatusWord::WATCHDOG));
+        assert!(r.status().has(StatusWord::QUICK_STOP));
+        assert_eq!(r.out.rpdo[0].controlword, 0x02);
+        assert_eq!(r.out.rpdo[1].controlword, 0x02);
+        // The master comes back: the trip stays latched.
+        for _ in 0..5 {
+            r.step();
+        }
+        assert!(r.status().has(StatusWord::WATCHDOG));
+        assert!(r
+            .drives
+            .iter()
+            .all(|d| d.state == Cia402State::QuickStopActive));
+        // A fault reset clears it; the drives leave quick stop but do not re-enable by themselves.
+        r.command(CommandWord::ENABLE | CommandWord::FAULT_RESET);
+        r.step();
+        r.command(CommandWord::ENABLE);
+        for _ in 0..5 {
+            r.step();
+        }
+        assert_eq!(r.out.feedback.fault, 0);
+        assert!(!r.status().has(StatusWord::WATCHDOG));
+        assert!(r
+            .drives
+            .iter()
+            .all(|d| d.state == Cia402State::ReadyToSwitchOn));
+        // A fresh enable edge moves again.
+        r.enable();
+        assert!(r.status().has(StatusWord::ALL_ENABLED));
+    }
+
+    #[test]
+    fn frozen_sequence_without_enabled_drives_is_no_trip() {
+        let mut r = Rig::new(1);
+        for _ in 0..10 {
+            r.step_frozen();
+        }
+        assert_eq!(r.out.feedback.fault, 0);
+    }
+
+    #[test]
+    fn a_silent_drive_is_lost_and_stops_the_rest() {
+        let mut r = Rig::new(3);
+        r.enable();
+        r.silent[1] = true;
+        for _ in 0..SILENT_CYCLES - 1 {
+            r.step();
+        }
+        assert_eq!(r.out.feedback.fault, 0);
+        r.step();
+        assert_eq!(r.out.feedback.fault, FaultCode::DriveLost as u16);
+        assert_eq!(r.cycle.fault_joint(), Some(1));
+        assert!(!r.status().has(StatusWord::BUS_OK));
+        r.step();
+        assert_eq!(r.drives[0].state, Cia402State::QuickStopActive);
+        assert_eq!(r.drives[2].state, Cia402State::QuickStopActive);
+        // A reset while it is still silent does not clear the fault.
+        r.command(CommandWord::FAULT_RESET);
+        r.step();
+        assert_eq!(r.out.feedback.fault, FaultCode::DriveLost as u16);
+    }
+
+    #[test]
+    fn an_old_heartbeat_is_a_lost_drive() {
+        let mut r = Rig::new(2);
+        r.step();
+        r.input.nodes[0].heartbeat_age_ms = Some(HEARTBEAT_TIMEOUT_MS + 1);
+        r.step();
+        assert_eq!(r.out.feedback.fault, FaultCode::DriveLost as u16);
+        assert_eq!(r.cycle.fault_joint(), Some(0));
+    }
+
+    #[test]
+    fn joint_count_must_match_to_enable() {
+        let mut r = Rig::new(2);
+        r.input.setpoints.joint_count = 3;
+        r.enable();
+        assert_eq!(r.out.feedback.fault, FaultCode::JointCountMismatch as u16);
+        assert!(r
+            .drives
+            .iter()
+            .all(|d| d.state != Cia402State::OperationEnabled));
+    }
+
+    #[test]
+    fn a_drive_fault_trips_and_a_reset_pulses_bit_7() {
+        let mut r = Rig::new(2);
+        r.enable();
+        r.drives[0].state = Cia402State::Fault;
+        r.input.nodes[0].emcy = Some(proto::canopen::emcy_code::OVERTEMPERATURE);
+        r.step();
+        r.input.nodes[0].emcy = None;
+        assert_eq!(r.out.feedback.fault, FaultCode::DriveFault as u16);
+        assert_eq!(r.out.feedback.joints[0].drive_error, 0x4210);
+        r.step();
+        assert_eq!(r.drives[1].state, Cia402State::QuickStopActive);
+        r.command(CommandWord::FAULT_RESET);
+        r.step();
+        assert_eq!(r.out.rpdo[0].controlword, 0x80);
+        r.command(0);
+        r.step();
+        assert_eq!(r.out.feedback.fault, 0);
+        assert_eq!(r.drives[0].state, Cia402State::ReadyToSwitchOn);
+        assert_eq!(r.drives[1].state, Cia402State::ReadyToSwitchOn);
+    }
+
+    #[test]
+    fn emergency_stop_holds_quick_stop_until_released_and_reset() {
+        let mut r = Rig::new(1);
+        r.enable();
+        r.command(CommandWord::ENABLE | CommandWord::QUICK_STOP);
+        r.step();
+        assert_eq!(r.out.rpdo[0].controlword, 0x02);
+        assert_eq!(r.out.feedback.fault, FaultCode::EmergencyStop as u16);
+        r.command(CommandWord::QUICK_STOP | CommandWord::FAULT_RESET);
+        r.step();
+        assert_eq!(
+            r.out.feedback.fault,
+            FaultCode::EmergencyStop as u16,
+            "held while the bit is set"
+        );
+        r.command(CommandWord::FAULT_RESET);
+        r.step();
+        assert_eq!(
+            r.out.feedback.fault,
+            FaultCode::EmergencyStop as u16,
+            "the reset edge came before release"
+        );
+        r.command(0);
+        r.step();
+        r.command(CommandWord::FAULT_RESET);
+        r.step();
+        assert_eq!(r.out.feedback.fault, 0);
+    }
+
+    #[test]
+    fn a_restarted_drive_needs_a_new_enable() {
+        let mut r = Rig::new(1);
+        r.enable();
+        r.input.nodes[0].boot_count += 1;
+        r.drives[0].state = Cia402State::SwitchOnDisabled;
+        r.step();
+        assert_eq!(r.out.feedback.fault, FaultCode::DriveLost as u16);
+        for _ in 0..5 {
+            r.step();
+        }
+        assert_ne!(r.drives[0].state, Cia402State::OperationEnabled);
+    }
+
+    #[test]
+    fn boot_failure_is_reported_and_blocks_enable() {
+        let mut r = Rig::new(1);
+        r.input.boot = BootPhase::Failed(FaultCode::AssemblyMismatch);
+        r.enable();
+        assert_eq!(r.out.feedback.fault, FaultCode::AssemblyMismatch as u16);
+        assert!(!r.status().has(StatusWord::BUS_OK));
+        assert_ne!(r.drives[0].state, Cia402State::OperationEnabled);
+    }
+
+    #[test]
+    fn velocity_comes_from_tpdo2_or_is_differenced() {
+        let mut r = Rig::new(1);
+        r.step();
+        r.drives[0].position += 100;
+        r.step();
+        let expected = to_micro(counts_to_rad(100) / 0.002);
+        assert!((r.out.feedback.joints[0].velocity - expected).abs() <= 1);
+        r.input.nodes[0].tpdo2 = Some(Tpdo2 {
+            velocity_actual: proto::canopen::COUNTS_PER_REV as i32,
+            error_code: 0,
+        });
+        r.step();
+        assert_eq!(
+            r.out.feedback.joints[0].velocity,
+            to_micro(std::f64::consts::TAU)
+        );
+    }
+}
