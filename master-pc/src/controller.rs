@@ -1,0 +1,549 @@
+//! The master cycle's update step: feedback and operator commands in, setpoints out.
+//!
+//! Pure: no tokio, no sockets, no allocation in [`Controller::update`]. The
+//! cycle task around it does read → update → write with one Modbus FC23
+//! transaction and applies operator commands between cycles.
+
+use proto::hmi::{ErrorBody, MoveJ, OperatorState};
+use proto::modbus::{to_micro, CommandWord, Feedback, Setpoints, MAX_JOINTS};
+use serde_json::{json, Value};
+
+use crate::planner::{Finish, Planner, Setpoint};
+use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
+
+/// What the cycle's Modbus transaction brought back.
+#[derive(Debug, Clone, Copy)]
+pub enum LinkInput<'a> {
+    /// motion-ctrl answered with its feedback block.
+    Feedback(&'a Feedback),
+    /// motion-ctrl refused the transaction with this Modbus exception code.
+    Exception(u8),
+    /// No link to motion-ctrl (not connected, dropped or timed out).
+    Down,
+}
+
+/// The measured joint state, SI, decoded from the feedback.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Measured {
+    /// Positions, rad (m).
+    pub q: [f64; MAX_JOINTS],
+    /// Velocities, rad/s (m/s).
+    pub dq: [f64; MAX_JOINTS],
+    /// Torques, N·m (N).
+    pub tau: [f64; MAX_JOINTS],
+    /// CiA 402 statuswords.
+    pub drive_status: [u16; MAX_JOINTS],
+    /// CiA 301 EMCY codes, 0 none.
+    pub drive_error: [u16; MAX_JOINTS],
+}
+
+impl Measured {
+    fn read(&mut self, fb: &Feedback) {
+        for (j, jf) in fb.joints.iter().enumerate() {
+            self.q[j] = proto::modbus::from_micro(jf.position);
+            self.dq[j] = proto::modbus::from_micro(jf.velocity);
+            self.tau[j] = f64::from(jf.torque) * 1e-3;
+            self.drive_status[j] = jf.drive_status;
+            self.drive_error[j] = jf.drive_error;
+        }
+    }
+}
+
+/// An operator command for the controller.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ControlOp {
+    /// Bring the drives to Operation enabled.
+    Enable,
+    /// Withdraw an `enable` that did not complete in time.
+    CancelEnable,
+    /// Disable the drives.
+    Disable,
+    /// Decelerate and hold.
+    Stop,
+    /// Clear a fault, protective stop or released emergency stop.
+    Reset,
+    /// Emergency stop.
+    Estop,
+    /// Release the emergency stop.
+    EstopRelease,
+    /// Joint move to the home configuration.
+    Home,
+    /// Joint move.
+    MoveJ(MoveJ),
+    /// Scale every motion's speed.
+    SetSpeedOverride(f64),
+}
+
+/// How the controller answered a command.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reply {
+    /// Done; the response's result.
+    Done(Value),
+    /// `enable` was accepted; the answer comes when the drives report Operation enabled.
+    EnablePending,
+}
+
+/// What the rest of the service sees of the controller after a cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Operator state.
+    pub state: OperatorState,
+    /// Whether the last transaction reached motion-ctrl.
+    pub link_up: bool,
+    /// The last feedback block (from the last good transaction).
+    pub feedback: Option<Feedback>,
+    /// Measured joints from it.
+    pub measured: Measured,
+    /// Why the arm is in fault or protective stop.
+    pub fault: Option<Cause>,
+    /// An emergency stop is latched.
+    pub estop_latched: bool,
+    /// An `enable` is in progress.
+    pub enable_pending: bool,
+    /// The setpoints of the next transaction.
+    pub setpoints: Setpoints,
+    /// The speed override asked for.
+    pub speed_override: f64,
+    /// Master cycles run.
+    pub cycles: u64,
+    /// Cycles that started more than one period late.
+    pub misses: u64,
+    /// Wall-clock time of the cycle, seconds since the UNIX epoch.
+    pub time: f64,
+}
+
+/// The master's cycle core.
+#[derive(Debug)]
+pub struct Controller {
+    /// Joints of the assembly.
+    dof: usize,
+    /// Operator state machine.
+    supervisor: Supervisor,
+    /// Joint-space motion.
+    planner: Planner,
+    /// Last measured joint state.
+    measured: Measured,
+    /// Last good feedback, `None` while the link is down.
+    feedback: Option<Feedback>,
+    /// Modbus exceptions in a row; a few are tolerated, more are a fault.
+    exceptions: u32,
+    /// Sequence number written last; changes every cycle for motion-ctrl's watchdog.
+    sequence: u16,
+    /// The planner's output, reused every cycle.
+    setpoint: Setpoint,
+    /// The setpoints the next transaction writes.
+    setpoints: Setpoints,
+}
+
+impl Controller {
+    /// A controller in `disconnected` for `planner`'s joints.
+    pub fn new(planner: Planner) -> Self {
+        let dof = planner.dof();
+        Self {
+            dof,
+            supervisor: Supervisor::new(),
+            planner,
+            measured: Measured::default(),
+            feedback: None,
+            exceptions: 0,
+            sequence: 0,
+            setpoint: Setpoint {
+                q: [0.0; MAX_JOINTS],
+                dq: [0.0; MAX_JOINTS],
+            },
+            setpoints: Setpoints {
+                joint_count: dof as u16,
+                ..Default::default()
+            },
+        }
+    }
+
+    /// The operator state.
+    pub fn state(&self) -> OperatorState {
+        self.supervisor.state()
+    }
+
+    /// The setpoints the next transaction writes.
+    pub fn setpoints(&self) -> &Setpoints {
+        &self.setpoints
+    }
+
+    /// Setpoints that disable the drives and hold: written once at shutdown.
+    pub fn shutdown_setpoints(&mut self) -> Setpoints {
+        self.sequence = self.sequence.wrapping_add(1);
+        let mut s = self.setpoints;
+        s.command = CommandWord(if self.supervisor.estop_latched() {
+            CommandWord::QUICK_STOP
+        } else {
+            0
+        });
+        s.mode = 0;
+        s.sequence = self.sequence;
+        s.velocity_ff = [0; MAX_JOINTS];
+        s
+    }
+
+    /// State changes since the last drain.
+    pub fn drain_transitions(&mut self) -> std::vec::Drain<'_, Transition> {
+        self.supervisor.drain_transitions()
+    }
+
+    /// One cycle: takes in what the transaction brought back, advances the
+    /// supervisor and the planner by `dt` seconds, and computes the next
+    /// setpoints. No I/O, no allocation.
+    pub fn update(&mut self, input: LinkInput<'_>, dt: f64) -> &Setpoints {
+        let n = self.dof;
+        match input {
+            LinkInput::Feedback(fb) => {
+                self.measured.read(fb);
+                self.feedback = Some(*fb);
+                self.exceptions = 0;
+                self.supervisor.feedback(fb, n);
+            }
+            LinkInput::Exception(code) => {
+                self.exceptions = self.exceptions.saturating_add(1);
+                self.supervisor.exception(code, self.exceptions);
+            }
+            LinkInput::Down => {
+                self.feedback = None;
+                self.exceptions = 0;
+                self.supervisor.link_down();
+            }
+        }
+        let cyclic = self.supervisor.cyclic();
+        if cyclic {
+            if let Some(f) = self.planner.step(dt, &mut self.setpoint) {
+                self.supervisor.motion_ended(match f {
+                    Finish::Reached => Cause::MotionFinished,
+                    Finish::Stopped => Cause::MotionStopped,
+                });
+            }
+        } else {
+            // Until the drives follow setpoints, the target is where the arm
+            // is, so that switching to cyclic position mode moves nothing.
+            self.planner.hold_at(&self.measured.q[..n]);
+            self.setpoint.q = self.measured.q;
+            self.setpoint.dq = [0.0; MAX_JOINTS];
+        }
+        self.sequence = self.sequence.wrapping_add(1);
+        let s = &mut self.setpoints;
+        s.command = self.supervisor.command_word();
+        s.mode = u16::from(cyclic);
+        s.sequence = self.sequence;
+        s.joint_count = n as u16;
+        for j in 0..MAX_JOINTS {
+            if j < n {
+                s.target[j] = to_micro(self.setpoint.q[j]);
+                s.velocity_ff[j] = if cyclic {
+                    to_micro(self.setpoint.dq[j])
+                } else {
+                    0
+                };
+            } else {
+                s.target[j] = 0;
+                s.velocity_ff[j] = 0;
+            }
+        }
+        &self.setpoints
+    }
+
+    /// Applies an operator command between cycles.
+    pub fn command(&mut self, op: ControlOp) -> Result<Reply, ErrorBody> {
+        let done = |s: &Self| Ok(Reply::Done(json!({ "state": state_name(s.state()) })));
+        match op {
+            ControlOp::Enable => {
+                if self.supervisor.command(Op::Enable)? {
+                    done(self)
+                } else {
+                    Ok(Reply::EnablePending)
+                }
+            }
+            ControlOp::CancelEnable => {
+                self.supervisor.cancel_enable();
+                done(self)
+            }
+            ControlOp::Disable => {
+                self.supervisor.command(Op::Disable)?;
+                done(self)
+            }
+            ControlOp::Estop => {
+                self.supervisor.command(Op::Estop)?;
+                done(self)
+            }
+            ControlOp::EstopRelease => {
+                self.supervisor.command(Op::EstopRelease)?;
+                done(self)
+            }
+            ControlOp::Reset => {
+                self.supervisor.command(Op::Reset)?;
+                done(self)
+            }
+            ControlOp::Stop => {
+                self.planner.stop();
+                if !self.planner.is_moving() {
+                    self.supervisor.motion_ended(Cause::MotionStopped);
+                }
+                done(self)
+            }
+            ControlOp::SetSpeedOverride(v) => {
+                self.planner.set_override(v)?;
+                Ok(Reply::Done(json!({ "speed_override": v })))
+            }
+            ControlOp::Home => {
+                let home = self.planner.home();
+                self.start_move(Op::Home, &home[..self.dof], None)
+            }
+            ControlOp::MoveJ(m) => self.start_move(Op::MoveJ, &m.target, m.speed),
+        }
+    }
+
+    fn start_move(
+        &mut self,
+        op: Op,
+        target: &[f64],
+        speed: Option<f64>,
+    ) -> Result<Reply, ErrorBody> {
+        // Malformed and out-of-limit targets are refused whatever the state,
+        // so the operator learns about them first.
+        self.planner.check_target(target).map_err(|e| e.to_body())?;
+        self.supervisor.may_move()?;
+        let duration = self
+            .planner
+            .move_j(target, speed)
+            .map_err(|e| e.to_body())?;
+        if self.planner.is_moving() {
+            self.supervisor.begin_motion(op);
+        }
+        Ok(Reply::Done(json!({ "duration_s": duration })))
+    }
+
+    /// The controller as the rest of the service sees it; `cycles`, `misses`
+    /// and `time` are the cycle task's to fill in.
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot {
+            state: self.supervisor.state(),
+            link_up: self.feedback.is_some(),
+            feedback: self.feedback,
+            measured: self.measured,
+            fault: self.supervisor.fault(),
+            estop_latched: self.supervisor.estop_latched(),
+            enable_pending: self.supervisor.enable_requested(),
+            setpoints: self.setpoints,
+            speed_override: self.planner.requested_override(),
+            cycles: 0,
+            misses: 0,
+            time: 0.0,
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::needless_range_loop)]
+mod tests {
+    use super::*;
+    use proto::canopen::Cia402State;
+    use proto::hmi::ErrorCode;
+    use proto::modbus::{JointFeedback, StatusWord};
+
+    const DT: f64 = 0.002;
+
+    fn controller() -> Controller {
+        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
+        Controller::new(Planner::new(&a))
+    }
+
+    /// A field level that follows the written setpoints at once.
+    fn feedback(sp: &Setpoints, drive: Cia402State, q: &[f64; 6]) -> Feedback {
+        let mut f = Feedback {
+            status: StatusWord(StatusWord::BUS_OK),
+            joints_found: 6,
+            last_sequence: sp.sequence,
+            ..Default::default()
+        };
+        for j in 0..6 {
+            f.joints[j] = JointFeedback {
+                position: to_micro(q[j]),
+                drive_status: drive.status_bits(),
+                ..Default::default()
+            };
+        }
+        if drive == Cia402State::OperationEnabled {
+            f.status.0 |= StatusWord::ALL_ENABLED;
+        }
+        f
+    }
+
+    fn enabled_at(q: &[f64; 6]) -> Controller {
+        let mut c = controller();
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, q)),
+            DT,
+        );
+        assert_eq!(c.command(ControlOp::Enable), Ok(Reply::EnablePending));
+        let sp = *c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, q)),
+            DT,
+        );
+        assert!(sp.command.has(CommandWord::ENABLE));
+        assert_eq!(sp.mode, 0);
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, q)),
+            DT,
+        );
+        assert_eq!(c.state(), OperatorState::Enabled);
+        c
+    }
+
+    #[test]
+    fn targets_start_at_the_measured_positions_so_nothing_jumps() {
+        let q = [0.1, -0.2, 0.3, 0.0, 0.5, -0.6];
+        let c = enabled_at(&q);
+        let sp = c.setpoints();
+        assert_eq!(sp.mode, 1);
+        assert_eq!(sp.joint_count, 6);
+        for j in 0..6 {
+            assert_eq!(sp.target[j], to_micro(q[j]));
+            assert_eq!(sp.velocity_ff[j], 0);
+        }
+        assert_eq!(sp.target[6], 0);
+    }
+
+    #[test]
+    fn the_sequence_changes_every_cycle_even_while_down() {
+        let mut c = controller();
+        let a = c.update(LinkInput::Down, DT).sequence;
+        let b = c.update(LinkInput::Down, DT).sequence;
+        assert_eq!(b, a.wrapping_add(1));
+        assert_eq!(c.state(), OperatorState::Disconnected);
+    }
+
+    #[test]
+    fn move_j_runs_to_the_target_and_ends_enabled() {
+        let mut c = enabled_at(&[0.0; 6]);
+        let target = [0.2, -0.3, 0.4, 0.0, 0.1, 0.0];
+        let r = c
+            .command(ControlOp::MoveJ(MoveJ {
+                target: target.to_vec(),
+                speed: Some(1.0),
+            }))
+            .unwrap();
+        let Reply::Done(v) = r else { panic!() };
+        let d = v["duration_s"].as_f64().unwrap();
+        assert!(d > 0.0);
+        assert_eq!(c.state(), OperatorState::Moving);
+        let busy = c.command(ControlOp::Home).unwrap_err();
+        assert_eq!(busy.code, ErrorCode::Busy);
+        let mut q = [0.0; 6];
+        for _ in 0..((d / DT) as usize + 10) {
+            let sp = *c.setpoints();
+            for j in 0..6 {
+                q[j] = proto::modbus::from_micro(sp.target[j]);
+            }
+            c.update(
+                LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &q)),
+                DT,
+            );
+        }
+        assert_eq!(c.state(), OperatorState::Enabled);
+        for j in 0..6 {
+            assert_eq!(c.setpoints().target[j], to_micro(target[j]));
+        }
+        let t: Vec<_> = c.drain_transitions().map(|t| (t.to, t.cause)).collect();
+        assert!(t.contains(&(OperatorState::Moving, Cause::Command(Op::MoveJ))));
+        assert!(t.contains(&(OperatorState::Enabled, Cause::MotionFinished)));
+    }
+
+    #[test]
+    fn motion_is_refused_when_not_enabled_and_limits_first() {
+        let mut c = controller();
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, &[0.0; 6])),
+            DT,
+        );
+        let e = c
+            .command(ControlOp::MoveJ(MoveJ {
+                target: vec![0.0; 6],
+                speed: None,
+            }))
+            .unwrap_err();
+        assert_eq!(e.code, ErrorCode::NotEnabled);
+        let e = c
+            .command(ControlOp::MoveJ(MoveJ {
+                target: vec![0.0; 5],
+                speed: None,
+            }))
+            .unwrap_err();
+        assert_eq!(e.code, ErrorCode::BadRequest);
+        let e = c
+            .command(ControlOp::MoveJ(MoveJ {
+                target: vec![0.0, 0.0, 10.0, 0.0, 0.0, 0.0],
+                speed: None,
+            }))
+            .unwrap_err();
+        assert_eq!(e.code, ErrorCode::Limit);
+        assert!(e.message.contains("joint 3"), "{}", e.message);
+    }
+
+    #[test]
+    fn estop_quick_stops_and_drops_cyclic_mode() {
+        let mut c = enabled_at(&[0.0; 6]);
+        c.command(ControlOp::MoveJ(MoveJ {
+            target: vec![0.5; 6],
+            speed: None,
+        }))
+        .unwrap();
+        for _ in 0..50 {
+            let sp = *c.setpoints();
+            c.update(
+                LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &[0.01; 6])),
+                DT,
+            );
+        }
+        c.command(ControlOp::Estop).unwrap();
+        let sp = *c.update(
+            LinkInput::Feedback(&feedback(
+                c.setpoints(),
+                Cia402State::QuickStopActive,
+                &[0.01; 6],
+            )),
+            DT,
+        );
+        assert_eq!(c.state(), OperatorState::EmergencyStop);
+        assert!(sp.command.has(CommandWord::QUICK_STOP));
+        assert!(!sp.command.has(CommandWord::ENABLE));
+        assert_eq!(sp.mode, 0);
+        assert_eq!(sp.target[0], to_micro(0.01));
+        let shut = c.shutdown_setpoints();
+        assert_eq!(shut.command, CommandWord(CommandWord::QUICK_STOP));
+    }
+
+    #[test]
+    fn stop_while_enabled_is_harmless() {
+        let mut c = enabled_at(&[0.0; 6]);
+        assert!(c.command(ControlOp::Stop).is_ok());
+        assert_eq!(c.state(), OperatorState::Enabled);
+    }
+
+    #[test]
+    fn a_lost_link_holds_and_needs_a_new_enable() {
+        let mut c = enabled_at(&[0.0; 6]);
+        c.command(ControlOp::MoveJ(MoveJ {
+            target: vec![0.5; 6],
+            speed: None,
+        }))
+        .unwrap();
+        c.update(LinkInput::Down, DT);
+        assert_eq!(c.state(), OperatorState::Disconnected);
+        let sp = *c.setpoints();
+        let sp = *c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &[0.0; 6])),
+            DT,
+        );
+        assert_eq!(c.state(), OperatorState::Disabled);
+        assert_eq!(sp.mode, 0);
+        assert!(!sp.command.has(CommandWord::ENABLE));
+        assert!(c.snapshot().link_up);
+    }
+}
