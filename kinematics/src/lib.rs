@@ -15,6 +15,7 @@ mod jacobian;
 mod planes;
 mod rpy;
 mod subproblems;
+mod urdf;
 
 pub use assembly::{
     Assembly, AssemblyDescription, Joint, JointDescription, JointKind, Payload, MAX_JOINTS,
