@@ -1,1 +1,286 @@
-//! upper-hmi
+//! upper-hmi: the operator console — an axum web server that relays browsers to master-pc.
+//!
+//! The service holds one NDJSON link to master-pc (DESIGN.md §2.1, [`link`]),
+//! serves the console page and a WebSocket per browser ([`http`]), and fans
+//! the master's telemetry and events out to every browser ([`hub`]).
+//!
+//! Architecture invariant: a browser never reaches master-pc, motion-ctrl or
+//! drive-sim directly; everything it does goes through this crate's one
+//! upstream link, with its request ids rewritten so browsers cannot collide.
+//!
+//! The skeleton console has no login yet (issue 6): every browser that can
+//! reach `--listen` may command the arm.
+
+pub mod console;
+pub mod http;
+pub mod hub;
+pub mod link;
+pub mod outbox;
+pub mod requests;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::str::FromStr;
+use std::sync::Arc;
+
+use tokio::net::TcpListener;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use crate::hub::Hub;
+use crate::link::{LinkSettings, MasterLink};
+
+/// Configuration of the console, from flags or the environment.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Config {
+    /// Address the web console (HTTP and WebSocket) listens on.
+    #[arg(long, env = "MODARM_HMI_LISTEN", default_value = "127.0.0.1:8080")]
+    pub listen: SocketAddr,
+    /// master-pc's NDJSON link, as host:port.
+    #[arg(long, env = "MODARM_MASTER_ADDR", default_value = "127.0.0.1:7100")]
+    pub master: String,
+    /// The token master-pc expects in `hello`.
+    #[arg(long, env = "MODARM_MASTER_TOKEN")]
+    pub token: MasterToken,
+    /// drive-sim's control API, for the simulator panel (issue 6); not contacted yet.
+    #[arg(
+        long,
+        env = "MODARM_DRIVE_SIM_URL",
+        default_value = "http://127.0.0.1:7300"
+    )]
+    pub drive_sim: String,
+}
+
+impl Config {
+    /// A configuration for tests: an ephemeral port on loopback, the given master and token.
+    pub fn for_test(master: impl Into<String>, token: &str) -> Config {
+        Config {
+            listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+            master: master.into(),
+            token: MasterToken(token.to_string()),
+            drive_sim: "http://127.0.0.1:7300".to_string(),
+        }
+    }
+}
+
+/// The shared secret for master-pc's `hello`; its `Debug` does not print it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct MasterToken(pub String);
+
+impl MasterToken {
+    /// The token's text, for the `hello` line only.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for MasterToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("MasterToken(<redacted>)")
+    }
+}
+
+impl FromStr for MasterToken {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(MasterToken(s.to_string()))
+    }
+}
+
+impl From<&str> for MasterToken {
+    fn from(s: &str) -> Self {
+        MasterToken(s.to_string())
+    }
+}
+
+/// Why the console could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The listening socket could not be bound.
+    #[error(
+        "upper-hmi cannot listen on {addr}: {source}; choose another port with --listen or MODARM_HMI_LISTEN"
+    )]
+    Listen {
+        /// The address asked for.
+        addr: SocketAddr,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The token is empty, so master-pc would refuse every hello.
+    #[error("the master-pc token is empty; set --token or MODARM_MASTER_TOKEN to the token master-pc was started with")]
+    EmptyToken,
+    /// `--master` is not `host:port`.
+    #[error("master-pc address {addr:?} is not host:port; set --master or MODARM_MASTER_ADDR, e.g. 127.0.0.1:7100")]
+    MasterAddr {
+        /// The value given.
+        addr: String,
+    },
+    /// The HTTP server failed while serving.
+    #[error("upper-hmi http server on {addr} failed: {source}; restart the console")]
+    Serve {
+        /// The address served.
+        addr: SocketAddr,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+}
+
+/// Runs the console until `shutdown` resolves, then stops gracefully.
+pub async fn run(
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), Error> {
+    Server::bind(config).await?.serve(shutdown).await
+}
+
+/// A console that has bound its port but not started serving; tests read the port from it.
+#[derive(Debug)]
+pub struct Server {
+    /// The bound HTTP listener, handed to axum in [`Server::serve`].
+    listener: TcpListener,
+    /// The address actually bound (the port is chosen by the OS for `:0`).
+    local_addr: SocketAddr,
+    /// The validated configuration.
+    config: Config,
+}
+
+impl Server {
+    /// Validates the configuration and binds `--listen`.
+    pub async fn bind(config: Config) -> Result<Server, Error> {
+        if config.token.expose().trim().is_empty() {
+            return Err(Error::EmptyToken);
+        }
+        if !is_host_port(&config.master) {
+            return Err(Error::MasterAddr {
+                addr: config.master.clone(),
+            });
+        }
+        let listener = TcpListener::bind(config.listen)
+            .await
+            .map_err(|source| Error::Listen {
+                addr: config.listen,
+                source,
+            })?;
+        let local_addr = listener.local_addr().map_err(|source| Error::Listen {
+            addr: config.listen,
+            source,
+        })?;
+        Ok(Server {
+            listener,
+            local_addr,
+            config,
+        })
+    }
+
+    /// The address the console listens on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
+    /// Serves until `shutdown` resolves; then closes every browser and the master link and waits for them.
+    pub async fn serve(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), Error> {
+        let Server {
+            listener,
+            local_addr,
+            config,
+        } = self;
+        let cancel = CancellationToken::new();
+        let hub = Arc::new(Hub::new(&config.master));
+        // Every task holds a clone of `done`; when the last one is dropped,
+        // `all_done.recv()` returns None and shutdown is complete (mini-redis).
+        let (done, mut all_done) = mpsc::channel::<()>(1);
+        let (forward_tx, forward_rx) = mpsc::channel(link::FORWARD_QUEUE);
+
+        let master_link = MasterLink::new(
+            LinkSettings {
+                addr: config.master.clone(),
+                token: config.token.clone(),
+                client_id: client_id(),
+            },
+            hub.clone(),
+            forward_rx,
+            cancel.clone(),
+        );
+        let link_done = done.clone();
+        tokio::spawn(async move {
+            master_link.run().await;
+            drop(link_done);
+        });
+
+        let app = http::router(http::AppState {
+            hub,
+            forward: forward_tx,
+            cancel: cancel.clone(),
+            done: done.clone(),
+            listen: local_addr,
+        });
+        tracing::info!(
+            listen = %local_addr,
+            master = %config.master,
+            drive_sim = %config.drive_sim,
+            "upper-hmi serving the console on http://{local_addr}/ (no login in this version)"
+        );
+
+        let stop = cancel.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            stop.cancel();
+        });
+        let served = axum::serve(listener, app)
+            .with_graceful_shutdown(cancel.clone().cancelled_owned())
+            .await;
+        // Whatever ended the server, stop the link and the browser sessions too.
+        cancel.cancel();
+        drop(done);
+        let _ = all_done.recv().await;
+        tracing::info!("upper-hmi stopped: browsers closed, master link closed");
+        served.map_err(|source| Error::Serve {
+            addr: local_addr,
+            source,
+        })
+    }
+}
+
+/// Whether `addr` looks like `host:port` with a numeric port.
+fn is_host_port(addr: &str) -> bool {
+    match addr.rsplit_once(':') {
+        Some((host, port)) => !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p != 0),
+        None => false,
+    }
+}
+
+/// A client id for master-pc's at-most-once check: fixed for this process, so
+/// every reconnect presents the same identity, and unlikely to repeat across restarts.
+fn client_id() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    format!("upper-hmi-{:x}-{:x}", std::process::id(), nanos)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn master_addresses_need_a_host_and_a_port() {
+        assert!(is_host_port("127.0.0.1:7100"));
+        assert!(is_host_port("master-pc:7100"));
+        assert!(is_host_port("[::1]:7100"));
+        assert!(!is_host_port("master-pc"));
+        assert!(!is_host_port(":7100"));
+        assert!(!is_host_port("master-pc:http"));
+        assert!(!is_host_port("master-pc:0"));
+    }
+
+    #[test]
+    fn the_token_is_not_printed() {
+        let c = Config::for_test("127.0.0.1:7100", "s3cret");
+        assert!(!format!("{c:?}").contains("s3cret"));
+    }
+}

@@ -1,0 +1,291 @@
+//! The browsers connected now, the link state they see, the latest telemetry, and the relay's counters.
+//!
+//! The master link writes into the hub and never waits on a browser: every
+//! message lands in the browser's [`Outbox`] and its session task is woken.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use axum::extract::ws::Utf8Bytes;
+use proto::hmi::AssemblyInfo;
+use tokio::sync::Notify;
+
+use crate::console::{ConsoleMessage, ConsoleWelcome, LinkState};
+use crate::outbox::Outbox;
+use crate::requests::BrowserId;
+
+/// Ordered messages a browser may have waiting before it counts as too slow.
+pub const OUTBOX_CAPACITY: usize = 256;
+
+/// One browser's side of the hub.
+#[derive(Debug)]
+pub struct BrowserSlot {
+    /// Messages waiting to be written to this browser.
+    outbox: Mutex<Outbox<Utf8Bytes>>,
+    /// Wakes the session's writer when the outbox gains a message.
+    ready: Notify,
+}
+
+impl BrowserSlot {
+    /// The next message to write, if any.
+    pub fn pop(&self) -> Option<Utf8Bytes> {
+        lock(&self.outbox).pop()
+    }
+
+    /// Whether the browser fell too far behind and must be closed.
+    pub fn is_overflowed(&self) -> bool {
+        lock(&self.outbox).is_overflowed()
+    }
+
+    /// Resolves once a message has been added since the last call.
+    pub async fn ready(&self) {
+        self.ready.notified().await
+    }
+
+    fn push(&self, msg: Utf8Bytes) -> bool {
+        let ok = lock(&self.outbox).push(msg);
+        self.ready.notify_one();
+        ok
+    }
+
+    fn offer_telemetry(&self, msg: Utf8Bytes) -> bool {
+        let replaced = lock(&self.outbox).offer_telemetry(msg);
+        self.ready.notify_one();
+        replaced
+    }
+}
+
+/// Counters behind `/metrics`.
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Browser WebSocket sessions opened.
+    pub browsers_opened: AtomicU64,
+    /// Browser sessions closed because their outbox overflowed.
+    pub browsers_too_slow: AtomicU64,
+    /// Messages handed to browsers' outboxes (every kind, every browser).
+    pub messages_to_browsers: AtomicU64,
+    /// Telemetry samples a slow browser never got because a newer one replaced them.
+    pub telemetry_stale_dropped: AtomicU64,
+    /// Browser requests forwarded to master-pc.
+    pub requests_forwarded: AtomicU64,
+    /// master-pc responses routed back to their browser.
+    pub responses_relayed: AtomicU64,
+    /// Requests answered `unavailable` because the link was down or dropped.
+    pub requests_unavailable: AtomicU64,
+    /// Browser messages refused as malformed.
+    pub browser_bad_requests: AtomicU64,
+    /// Lines from master-pc that could not be read or routed.
+    pub master_bad_lines: AtomicU64,
+    /// Connection attempts to master-pc.
+    pub link_attempts: AtomicU64,
+    /// Times the link came up after having been up before.
+    pub link_reconnects: AtomicU64,
+    /// Times the link went down after having been up.
+    pub link_losses: AtomicU64,
+}
+
+impl Counters {
+    /// Adds one to `counter`.
+    pub fn bump(counter: &AtomicU64) {
+        counter.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Reads `counter`.
+    pub fn get(counter: &AtomicU64) -> u64 {
+        counter.load(Ordering::Relaxed)
+    }
+}
+
+/// Shared state between the master link and the browser sessions.
+#[derive(Debug)]
+pub struct Hub {
+    /// Browsers connected now.
+    browsers: Mutex<HashMap<BrowserId, Arc<BrowserSlot>>>,
+    /// Source of browser ids.
+    next_browser: AtomicU64,
+    /// The link as browsers and `/healthz` see it.
+    link: Mutex<LinkState>,
+    /// The assembly from the last welcome, kept while the link is down.
+    assembly: Mutex<Option<AssemblyInfo>>,
+    /// The last telemetry message as sent to browsers, for `/api/state` and new browsers.
+    latest_telemetry: Mutex<Option<Utf8Bytes>>,
+    /// What `/metrics` reports.
+    pub counters: Counters,
+}
+
+impl Hub {
+    /// A hub with no browsers and the link not yet connected to `master`.
+    pub fn new(master: &str) -> Self {
+        Self {
+            browsers: Mutex::new(HashMap::new()),
+            next_browser: AtomicU64::new(1),
+            link: Mutex::new(LinkState {
+                connected: false,
+                detail: format!("connecting to master-pc at {master}"),
+                role: None,
+                assembly: None,
+            }),
+            assembly: Mutex::new(None),
+            latest_telemetry: Mutex::new(None),
+            counters: Counters::default(),
+        }
+    }
+
+    /// Registers a browser; its outbox already holds the welcome and the latest telemetry.
+    pub fn attach(&self) -> (BrowserId, Arc<BrowserSlot>) {
+        let id = self.next_browser.fetch_add(1, Ordering::Relaxed);
+        let slot = Arc::new(BrowserSlot {
+            outbox: Mutex::new(Outbox::new(OUTBOX_CAPACITY)),
+            ready: Notify::new(),
+        });
+        // The browsers lock is held while the welcome is built so that a link
+        // change either shows in the welcome or follows it as a `link` message.
+        let mut browsers = lock(&self.browsers);
+        let mut link = lock(&self.link).clone();
+        link.assembly = None;
+        let welcome = ConsoleMessage::Welcome(ConsoleWelcome {
+            server: format!("upper-hmi {}", env!("CARGO_PKG_VERSION")),
+            browser: id,
+            assembly: lock(&self.assembly).clone(),
+            link,
+        });
+        slot.push(encode(&welcome));
+        if let Some(t) = lock(&self.latest_telemetry).clone() {
+            slot.offer_telemetry(t);
+        }
+        browsers.insert(id, slot.clone());
+        Counters::bump(&self.counters.browsers_opened);
+        (id, slot)
+    }
+
+    /// Forgets a browser whose session ended.
+    pub fn detach(&self, id: BrowserId) {
+        lock(&self.browsers).remove(&id);
+    }
+
+    /// Browsers connected now.
+    pub fn browser_count(&self) -> usize {
+        lock(&self.browsers).len()
+    }
+
+    /// Queues `msg` for one browser; false when that browser is gone.
+    pub fn send_to(&self, id: BrowserId, msg: &ConsoleMessage) -> bool {
+        let slot = lock(&self.browsers).get(&id).cloned();
+        match slot {
+            Some(slot) => {
+                self.queue(id, &slot, encode(msg));
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Queues `msg` for every browser.
+    pub fn broadcast(&self, msg: &ConsoleMessage) {
+        let text = encode(msg);
+        for (id, slot) in self.slots() {
+            self.queue(id, &slot, text.clone());
+        }
+    }
+
+    /// Offers a telemetry message to every browser (latest value wins) and keeps it for `/api/state`.
+    pub fn publish_telemetry(&self, msg: &ConsoleMessage) {
+        let text = encode(msg);
+        *lock(&self.latest_telemetry) = Some(text.clone());
+        for (_, slot) in self.slots() {
+            Counters::bump(&self.counters.messages_to_browsers);
+            if slot.offer_telemetry(text.clone()) {
+                Counters::bump(&self.counters.telemetry_stale_dropped);
+            }
+        }
+    }
+
+    /// Records a new link state and tells every browser.
+    pub fn set_link(&self, state: LinkState) {
+        if let Some(a) = &state.assembly {
+            *lock(&self.assembly) = Some(a.clone());
+        }
+        {
+            let mut link = lock(&self.link);
+            *link = state.clone();
+            link.assembly = None;
+        }
+        self.broadcast(&ConsoleMessage::Link(state));
+    }
+
+    /// The link state now (without the assembly).
+    pub fn link(&self) -> LinkState {
+        lock(&self.link).clone()
+    }
+
+    /// The last telemetry message, as JSON text.
+    pub fn latest_telemetry(&self) -> Option<Utf8Bytes> {
+        lock(&self.latest_telemetry).clone()
+    }
+
+    fn slots(&self) -> Vec<(BrowserId, Arc<BrowserSlot>)> {
+        lock(&self.browsers)
+            .iter()
+            .map(|(id, s)| (*id, s.clone()))
+            .collect()
+    }
+
+    fn queue(&self, id: BrowserId, slot: &BrowserSlot, text: Utf8Bytes) {
+        Counters::bump(&self.counters.messages_to_browsers);
+        if !slot.push(text) {
+            tracing::warn!(
+                browser = id,
+                "browser is too slow: {OUTBOX_CAPACITY} messages waiting; closing its session"
+            );
+        }
+    }
+}
+
+/// A console message as WebSocket text.
+pub fn encode(msg: &ConsoleMessage) -> Utf8Bytes {
+    Utf8Bytes::from(serde_json::to_string(msg).expect("console messages serialize"))
+}
+
+/// Locks `m`, recovering from a panic elsewhere: every critical section here leaves the data consistent.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::Value;
+
+    fn kinds(slot: &BrowserSlot) -> Vec<String> {
+        std::iter::from_fn(|| slot.pop())
+            .map(|t| {
+                let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                v["type"].as_str().unwrap().to_string()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_new_browser_gets_the_welcome_first() {
+        let hub = Hub::new("127.0.0.1:7100");
+        let (_, slot) = hub.attach();
+        assert_eq!(kinds(&slot), vec!["welcome"]);
+    }
+
+    #[test]
+    fn a_message_for_one_browser_reaches_only_that_browser() {
+        let hub = Hub::new("m:1");
+        let (a, sa) = hub.attach();
+        let (_, sb) = hub.attach();
+        kinds(&sa);
+        kinds(&sb);
+        let msg = ConsoleMessage::Link(hub.link());
+        assert!(hub.send_to(a, &msg));
+        assert_eq!(kinds(&sa), vec!["link"]);
+        assert!(kinds(&sb).is_empty());
+        hub.detach(a);
+        assert!(!hub.send_to(a, &msg));
+        assert_eq!(hub.browser_count(), 1);
+    }
+}
