@@ -202,7 +202,13 @@ impl Hub {
     }
 
     /// Records a new link state and tells every browser.
+    ///
+    /// When the link goes down the kept telemetry is dropped: a position from
+    /// a lost link is history, and `/api/state` must not present it as the arm's.
     pub fn set_link(&self, state: LinkState) {
+        if !state.connected {
+            *lock(&self.latest_telemetry) = None;
+        }
         if let Some(a) = &state.assembly {
             *lock(&self.assembly) = Some(a.clone());
         }
@@ -287,5 +293,40 @@ mod tests {
         hub.detach(a);
         assert!(!hub.send_to(a, &msg));
         assert_eq!(hub.browser_count(), 1);
+    }
+
+    fn down() -> LinkState {
+        LinkState {
+            connected: false,
+            detail: "lost".into(),
+            role: None,
+            assembly: None,
+        }
+    }
+
+    #[test]
+    fn telemetry_goes_to_every_browser_and_is_forgotten_when_the_link_drops() {
+        let hub = Hub::new("m:1");
+        let (_, sa) = hub.attach();
+        let (_, sb) = hub.attach();
+        kinds(&sa);
+        kinds(&sb);
+        let t: ConsoleMessage = serde_json::from_value(serde_json::json!({
+            "type":"telemetry","seq":1,"time":0.0,"state":"disabled","joints":[],
+            "tcp":{"position":[0.0,0.0,0.0],"rpy":[0.0,0.0,0.0]},"faults":[]
+        }))
+        .unwrap();
+        hub.publish_telemetry(&t);
+        hub.publish_telemetry(&t);
+        assert_eq!(kinds(&sa), vec!["telemetry"]);
+        assert_eq!(kinds(&sb), vec!["telemetry"]);
+        assert_eq!(Counters::get(&hub.counters.telemetry_stale_dropped), 2);
+        assert!(hub.latest_telemetry().is_some());
+        hub.set_link(down());
+        assert!(hub.latest_telemetry().is_none());
+        assert_eq!(kinds(&sa), vec!["link"]);
+        // A browser that arrives now gets no stale sample.
+        let (_, sc) = hub.attach();
+        assert_eq!(kinds(&sc), vec!["welcome"]);
     }
 }

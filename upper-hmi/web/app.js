@@ -10,6 +10,8 @@ let nextId = 1;
 let reconnectDelay = 250;
 let dof = 6;
 let lastJoints = null;
+/** Joint limits in degrees from the assembly, for checking a MoveJ before it is sent. */
+let limits = [];
 /** Requests sent and not yet answered: id → op, so the log can name what was answered. */
 const pending = new Map();
 
@@ -29,6 +31,8 @@ function setLink(connected, detail) {
   el.textContent = detail;
   el.title = detail;
   el.className = connected ? "link link-up" : "link link-down";
+  // Readouts from a lost link are history, not the arm's state: grey them out.
+  document.body.classList.toggle("stale", !connected);
   if (!connected) setState("disconnected");
 }
 
@@ -43,6 +47,7 @@ function setAssembly(assembly) {
   if (!assembly) return;
   dof = Math.min(assembly.dof, MAX_JOINTS);
   $("assembly").textContent = `${assembly.name}, ${assembly.dof} joints`;
+  limits = assembly.joints.map((j) => (j.kind === "prismatic" ? null : { name: j.name, lower: j.lower * DEG, upper: j.upper * DEG }));
   for (let i = 0; i < MAX_JOINTS; i++) {
     const shown = i < dof;
     $(`joint-row-${i}`).hidden = !shown;
@@ -153,6 +158,12 @@ function moveJ(ev) {
     const deg = Number.parseFloat($(`movej-${i}`).value);
     if (!Number.isFinite(deg)) {
       log(`MoveJ not sent: joint ${i + 1} needs an angle in degrees`, "err");
+      $(`movej-${i}`).focus();
+      return;
+    }
+    const lim = limits[i];
+    if (lim && (deg < lim.lower || deg > lim.upper)) {
+      log(`MoveJ not sent: ${lim.name} target ${deg}° is outside its limits [${lim.lower.toFixed(1)}°, ${lim.upper.toFixed(1)}°]`, "err");
       $(`movej-${i}`).focus();
       return;
     }
