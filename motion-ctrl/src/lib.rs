@@ -1,6 +1,371 @@
 //! motion-ctrl: the Modbus TCP server for the master and the CANopen master of the bus.
+//!
+//! Bird's-eye view: the Modbus server writes the master's setpoints into the
+//! [`register_map::RegisterMap`]; the bus receiver collects the drives' PDOs,
+//! EMCYs and heartbeats into the [`process_image::ProcessImage`]; every bus
+//! cycle the [`sync_producer`] sends SYNC, runs the pure [`cycle::Cycle`]
+//! update and sends the RPDO1s and publishes the feedback block. The
+//! [`boot::NetworkBoot`] task resets, identifies, configures and starts the
+//! drives, and restarts any that boot again.
+//!
+//! Architecture invariant: all decisions about what the drives are told live
+//! in `cycle` (pure, no I/O); the tasks around it only move data.
 
+pub mod boot;
 pub mod bus_load;
 pub mod cycle;
+pub mod http;
+pub mod identity;
+pub mod modbus_server;
+pub mod process_image;
+pub mod receiver;
 pub mod register_map;
+pub mod sdo_client;
+pub mod sync_producer;
 pub mod timing;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use canbus::{Bus, BusSpec};
+use kinematics::Assembly;
+use tokio::net::TcpListener;
+use tokio::sync::{broadcast, mpsc};
+
+use crate::process_image::ProcessImage;
+use crate::timing::CycleTiming;
+
+/// Shortest bus cycle accepted, µs.
+pub const MIN_CYCLE_US: u32 = 500;
+/// Longest bus cycle accepted, µs (the drives' RPDO watchdog is 20 ms).
+pub const MAX_CYCLE_US: u32 = 10_000;
+
+/// Configuration of motion-ctrl.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Config {
+    /// Modbus TCP listen address (the master connects here).
+    #[arg(
+        long = "modbus",
+        env = "MODARM_MODBUS_LISTEN",
+        default_value = "127.0.0.1:1502"
+    )]
+    pub modbus: SocketAddr,
+    /// HTTP listen address for /healthz and /metrics.
+    #[arg(
+        long = "http",
+        env = "MODARM_MOTION_CTRL_HTTP",
+        default_value = "127.0.0.1:7201"
+    )]
+    pub http: SocketAddr,
+    /// The CAN bus: udp://GROUP:PORT, udp-broadcast://ADDR:PORT or socketcan://IFACE.
+    #[arg(
+        long = "can",
+        env = "MODARM_CAN",
+        default_value = "udp://239.255.74.1:47000"
+    )]
+    pub can: BusSpec,
+    /// The assembly the bus must hold: a builtin name or an assembly file.
+    #[arg(
+        long = "assembly",
+        env = "MODARM_ASSEMBLY",
+        default_value = "paper-6dof"
+    )]
+    pub assembly: String,
+    /// Bus cycle (SYNC period), µs.
+    #[arg(long = "cycle-us", env = "MODARM_BUS_CYCLE_US", default_value_t = 2000)]
+    pub cycle_us: u32,
+    /// Bus cycles the master's sequence may stay unchanged while a drive is enabled.
+    #[arg(
+        long = "watchdog-cycles",
+        env = "MODARM_WATCHDOG_CYCLES",
+        default_value_t = 3
+    )]
+    pub watchdog_cycles: u32,
+    /// How long the boot waits for every drive's boot-up before resetting the bus again, ms.
+    #[arg(
+        long = "boot-timeout-ms",
+        env = "MODARM_BOOT_TIMEOUT_MS",
+        default_value_t = 2000
+    )]
+    pub boot_timeout_ms: u64,
+}
+
+impl Config {
+    /// A configuration for tests: both servers on 127.0.0.1:0, the given bus and assembly.
+    pub fn for_test(can: &str, assembly: &str) -> Config {
+        Config {
+            modbus: "127.0.0.1:0".parse().expect("literal address"),
+            http: "127.0.0.1:0".parse().expect("literal address"),
+            can: can.parse().expect("tests pass a valid bus address"),
+            assembly: assembly.to_string(),
+            cycle_us: 2000,
+            watchdog_cycles: 3,
+            boot_timeout_ms: 1000,
+        }
+    }
+}
+
+/// Errors of motion-ctrl.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A listening socket could not be bound.
+    #[error("motion-ctrl cannot listen on {addr}: {source}; choose another port with {flag}")]
+    Bind {
+        /// The address asked for.
+        addr: SocketAddr,
+        /// The flag and environment variable that set it.
+        flag: &'static str,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The CAN bus could not be opened.
+    #[error(
+        "motion-ctrl cannot open the can bus: {source}; choose another with --can or MODARM_CAN"
+    )]
+    Can {
+        /// The transport error.
+        source: canbus::Error,
+    },
+    /// The expected assembly could not be loaded.
+    #[error("motion-ctrl cannot load the assembly {name:?}: {source}; choose another with --assembly or MODARM_ASSEMBLY")]
+    Assembly {
+        /// What was asked for.
+        name: String,
+        /// Why it failed.
+        source: kinematics::Error,
+    },
+    /// The assembly has more joints than the Modbus map holds.
+    #[error("motion-ctrl: the assembly {name} has {dof} joints, the modbus map holds at most {max}; choose a smaller assembly with --assembly")]
+    TooManyJoints {
+        /// Assembly name.
+        name: String,
+        /// Its joints.
+        dof: usize,
+        /// The map's room.
+        max: usize,
+    },
+    /// The bus cycle is out of range or does not fit on the bus.
+    #[error("motion-ctrl: a bus cycle of {cycle_us} µs {why}; choose another with --cycle-us or MODARM_BUS_CYCLE_US")]
+    Cycle {
+        /// The cycle asked for.
+        cycle_us: u32,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// A server stopped with an I/O error.
+    #[error("motion-ctrl {what} stopped: {source}")]
+    Serve {
+        /// Which server.
+        what: &'static str,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+/// Bits one cycle puts on the bus with `dof` drives: SYNC, RPDO1 and TPDO1 per
+/// drive, a tenth of a TPDO2 per drive, and the heartbeats, with all-zero data.
+pub fn cycle_bits(dof: usize, cycle_us: u32) -> f64 {
+    use proto::canopen::{sync_frame, NmtState, Rpdo1, Tpdo1, Tpdo2};
+    let per_drive = Rpdo1::default().frame(1).wire_bits() + Tpdo1::default().frame(1).wire_bits();
+    let tpdo2 = f64::from(Tpdo2::default().frame(1).wire_bits()) / 10.0;
+    let heartbeats = f64::from(NmtState::Operational.heartbeat(1).wire_bits())
+        * (dof as f64 + 1.0)
+        * f64::from(cycle_us)
+        / 100_000.0;
+    f64::from(sync_frame().wire_bits()) + dof as f64 * (f64::from(per_drive) + tpdo2) + heartbeats
+}
+
+/// motion-ctrl with its sockets bound, ready to serve.
+pub struct MotionCtrl {
+    /// The configuration it was bound with.
+    config: Config,
+    /// The expected assembly.
+    assembly: Assembly,
+    /// Modbus listener.
+    modbus: TcpListener,
+    /// HTTP listener.
+    http: TcpListener,
+    /// The CAN bus.
+    bus: Bus,
+}
+
+impl MotionCtrl {
+    /// Checks the configuration, loads the assembly, binds both ports and opens the bus.
+    pub async fn bind(config: Config) -> Result<MotionCtrl, Error> {
+        let assembly = Assembly::load(&config.assembly).map_err(|source| Error::Assembly {
+            name: config.assembly.clone(),
+            source,
+        })?;
+        if assembly.dof() > proto::modbus::MAX_JOINTS {
+            return Err(Error::TooManyJoints {
+                name: assembly.name().to_string(),
+                dof: assembly.dof(),
+                max: proto::modbus::MAX_JOINTS,
+            });
+        }
+        if !(MIN_CYCLE_US..=MAX_CYCLE_US).contains(&config.cycle_us) {
+            return Err(Error::Cycle {
+                cycle_us: config.cycle_us,
+                why: format!("is outside {MIN_CYCLE_US} to {MAX_CYCLE_US} µs"),
+            });
+        }
+        let load = cycle_bits(assembly.dof(), config.cycle_us) / f64::from(config.cycle_us);
+        if load > 1.0 {
+            return Err(Error::Cycle {
+                cycle_us: config.cycle_us,
+                why: format!(
+                    "needs {:.0} % of the 1 Mbit/s bus for {} drives",
+                    load * 100.0,
+                    assembly.dof()
+                ),
+            });
+        }
+        if load > 0.7 {
+            tracing::warn!(
+                load_percent = format_args!("{:.0}", load * 100.0),
+                "the bus cycle leaves little room on the bus; consider a longer --cycle-us"
+            );
+        }
+        let modbus = TcpListener::bind(config.modbus)
+            .await
+            .map_err(|source| Error::Bind {
+                addr: config.modbus,
+                flag: "--modbus or MODARM_MODBUS_LISTEN",
+                source,
+            })?;
+        let http = TcpListener::bind(config.http)
+            .await
+            .map_err(|source| Error::Bind {
+                addr: config.http,
+                flag: "--http or MODARM_MOTION_CTRL_HTTP",
+                source,
+            })?;
+        let bus = Bus::open(&config.can).map_err(|source| Error::Can { source })?;
+        Ok(MotionCtrl {
+            config,
+            assembly,
+            modbus,
+            http,
+            bus,
+        })
+    }
+
+    /// Where the Modbus server listens.
+    pub fn modbus_addr(&self) -> SocketAddr {
+        self.modbus.local_addr().unwrap_or(self.config.modbus)
+    }
+
+    /// Where the HTTP server listens.
+    pub fn http_addr(&self) -> SocketAddr {
+        self.http.local_addr().unwrap_or(self.config.http)
+    }
+
+    /// Serves until `shutdown` resolves, then stops every task: the cycle
+    /// leaves the drives in Shutdown with brakes engaged and the bus
+    /// Pre-operational.
+    pub async fn serve(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), Error> {
+        let MotionCtrl {
+            config,
+            assembly,
+            modbus,
+            http,
+            bus,
+        } = self;
+        let dof = assembly.dof();
+        let period = Duration::from_micros(u64::from(config.cycle_us));
+        let image = Arc::new(ProcessImage::new(dof, CycleTiming::new(period)));
+        tracing::info!(
+            modbus = %modbus.local_addr().map_err(|source| Error::Serve { what: "modbus server", source })?,
+            http = %http.local_addr().map_err(|source| Error::Serve { what: "http server", source })?,
+            can = %config.can,
+            assembly = assembly.name(),
+            drives = dof,
+            cycle_us = config.cycle_us,
+            "motion-ctrl serving"
+        );
+
+        let (stop_tx, _) = broadcast::channel::<()>(1);
+        let (sdo_tx, sdo_rx) = mpsc::channel(64);
+        let (boot_tx, boot_rx) = mpsc::channel(64);
+        let mut tasks = tokio::task::JoinSet::new();
+        tasks.spawn(receiver::run(
+            bus.clone(),
+            image.clone(),
+            receiver::Routes {
+                sdo: sdo_tx,
+                boot_ups: boot_tx,
+            },
+            stop_tx.subscribe(),
+        ));
+        tasks.spawn(sync_producer::heartbeat(
+            bus.clone(),
+            image.clone(),
+            stop_tx.subscribe(),
+        ));
+        let cycle = cycle::Cycle::new(dof, config.cycle_us, config.watchdog_cycles);
+        tasks.spawn(sync_producer::run(
+            bus.clone(),
+            image.clone(),
+            cycle,
+            period,
+            stop_tx.subscribe(),
+        ));
+        let boot = boot::NetworkBoot {
+            bus: bus.clone(),
+            image: image.clone(),
+            assembly,
+            sdo: sdo_client::SdoClient::new(bus.clone(), sdo_rx),
+            boot_ups: boot_rx,
+            boot_timeout: Duration::from_millis(config.boot_timeout_ms.max(10)),
+        };
+        tasks.spawn(boot.run(stop_tx.subscribe()));
+
+        let modbus_task = tokio::spawn(modbus_server::run(
+            modbus,
+            image.clone(),
+            stop_tx.subscribe(),
+        ));
+        let mut http_stop = stop_tx.subscribe();
+        let http_task = tokio::spawn(async move {
+            axum::serve(http, http::router(http::HttpState { image, bus }))
+                .with_graceful_shutdown(async move {
+                    let _ = http_stop.recv().await;
+                })
+                .await
+        });
+
+        shutdown.await;
+        tracing::info!("motion-ctrl shutting down");
+        let _ = stop_tx.send(());
+        while tasks.join_next().await.is_some() {}
+        let modbus_result = modbus_task.await;
+        let http_result = http_task.await;
+        if let Ok(Err(source)) = modbus_result {
+            return Err(Error::Serve {
+                what: "modbus server",
+                source,
+            });
+        }
+        if let Ok(Err(source)) = http_result {
+            return Err(Error::Serve {
+                what: "http server",
+                source,
+            });
+        }
+        tracing::info!("motion-ctrl stopped");
+        Ok(())
+    }
+}
+
+/// Runs motion-ctrl until `shutdown` resolves.
+pub async fn run(
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), Error> {
+    MotionCtrl::bind(config).await?.serve(shutdown).await
+}

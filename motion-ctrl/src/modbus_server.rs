@@ -1,0 +1,119 @@
+//! The Modbus TCP server: a tokio-modbus `Service` mapping FC03/04/06/16/23 onto the register map.
+
+use std::future::{ready, Ready};
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use proto::modbus::MapError;
+use tokio::net::TcpListener;
+use tokio::sync::{broadcast, OwnedSemaphorePermit, Semaphore};
+use tokio_modbus::server::tcp::{accept_tcp_connection, Server};
+use tokio_modbus::{ExceptionCode, Request, Response};
+
+use crate::process_image::{lock, Counters, ProcessImage};
+
+/// Most Modbus connections served at once; more are refused until one closes.
+pub const MAX_CONNECTIONS: usize = 16;
+
+/// One connection's view of the register map.
+pub struct MapService {
+    /// The shared register map and counters.
+    image: Arc<ProcessImage>,
+    /// Who is connected, for logs.
+    peer: SocketAddr,
+    /// Held while the connection lives, so the connection cap frees up on close.
+    _permit: OwnedSemaphorePermit,
+}
+
+fn exception(e: MapError) -> ExceptionCode {
+    match e {
+        MapError::IllegalAddress => ExceptionCode::IllegalDataAddress,
+        MapError::IllegalValue => ExceptionCode::IllegalDataValue,
+    }
+}
+
+impl MapService {
+    fn answer(&self, req: Request<'static>) -> Result<Response, ExceptionCode> {
+        let mut map = lock(&self.image.registers);
+        let r = match &req {
+            Request::ReadHoldingRegisters(a, n) => {
+                map.read_holding(*a, *n).map(Response::ReadHoldingRegisters)
+            }
+            Request::ReadInputRegisters(a, n) => {
+                map.read_input(*a, *n).map(Response::ReadInputRegisters)
+            }
+            Request::WriteSingleRegister(a, v) => map
+                .write(*a, &[*v])
+                .map(|()| Response::WriteSingleRegister(*a, *v)),
+            Request::WriteMultipleRegisters(a, vs) => map
+                .write(*a, vs)
+                .map(|()| Response::WriteMultipleRegisters(*a, vs.len() as u16)),
+            Request::ReadWriteMultipleRegisters(ra, rn, wa, vs) => map
+                .read_write(*ra, *rn, *wa, vs)
+                .map(Response::ReadWriteMultipleRegisters),
+            _ => {
+                drop(map);
+                tracing::warn!(peer = %self.peer, request = ?req, "refused a modbus request: function not supported (use 3, 4, 6, 16 or 23)");
+                return Err(ExceptionCode::IllegalFunction);
+            }
+        };
+        drop(map);
+        r.map_err(|e| {
+            tracing::warn!(peer = %self.peer, request = ?req, "refused a modbus request: {e}");
+            exception(e)
+        })
+    }
+}
+
+impl tokio_modbus::server::Service for MapService {
+    type Request = Request<'static>;
+    type Response = Response;
+    type Exception = ExceptionCode;
+    type Future = Ready<Result<Response, ExceptionCode>>;
+
+    fn call(&self, req: Self::Request) -> Self::Future {
+        Counters::bump(&self.image.counters.modbus_requests);
+        let r = self.answer(req);
+        if r.is_err() {
+            Counters::bump(&self.image.counters.modbus_exceptions);
+        }
+        ready(r)
+    }
+}
+
+/// Serves Modbus on `listener` until shutdown; open connections are dropped then.
+pub async fn run(
+    listener: TcpListener,
+    image: Arc<ProcessImage>,
+    mut shutdown: broadcast::Receiver<()>,
+) -> std::io::Result<()> {
+    let limit = Arc::new(Semaphore::new(MAX_CONNECTIONS));
+    let new_service = {
+        let image = image.clone();
+        move |peer: SocketAddr| {
+            let Ok(permit) = limit.clone().try_acquire_owned() else {
+                tracing::warn!(%peer, "refused a modbus connection: {MAX_CONNECTIONS} are open already");
+                return Ok(None);
+            };
+            Counters::bump(&image.counters.modbus_connections);
+            tracing::info!(%peer, "modbus client connected");
+            Ok(Some(MapService {
+                image: image.clone(),
+                peer,
+                _permit: permit,
+            }))
+        }
+    };
+    let on_connected = |stream, peer| {
+        let r = accept_tcp_connection(stream, peer, &new_service);
+        async move { r }
+    };
+    let on_error = |e: std::io::Error| tracing::debug!("modbus connection ended: {e}");
+    let stop = async move {
+        let _ = shutdown.recv().await;
+    };
+    Server::new(listener)
+        .serve_until(&on_connected, on_error, stop)
+        .await
+        .map(|_| ())
+}
