@@ -1,0 +1,1510 @@
+//! One simulated CiA 402 joint drive: NMT slave, power state machine, object dictionary, watchdogs and the CSP position loop.
+//!
+//! A [`Drive`] is pure: it consumes CAN frames ([`Drive::on_frame`]) and time
+//! steps with the plant's sensor readings ([`Drive::step`]) and produces the
+//! frames to send and the torque and brake command for its joint. It never
+//! touches a socket or a clock, so it is tested at byte level.
+
+use proto::canopen::{
+    counts_to_rad, emcy_code, od, rad_to_counts, sdo_abort, CanFrame, Cia402State, Cob,
+    Controlword, DeviceCommand, Emcy, NmtCommand, NmtState, Rpdo1, Statusword, Tpdo1, Tpdo2,
+    COUNTS_PER_REV, MODE_CSP,
+};
+
+use crate::sdo::{ObjectDictionary, SdoServer};
+
+/// Simulated time, µs since the simulator started.
+pub type Micros = u64;
+
+/// Node id of the NMT master's heartbeat (motion-ctrl).
+pub const MASTER_NODE: u8 = 127;
+/// CiA 301 device type of a CiA 402 servo drive.
+pub const DEVICE_TYPE: u32 = 0x0002_0192;
+/// Vendor id in 0x1018 sub 1 ("MAR").
+pub const VENDOR_ID: u32 = 0x004D_4152;
+/// TPDO2 goes out on every this many SYNCs.
+pub const TPDO2_EVERY: u32 = 10;
+/// Time the power-off brake takes to engage or release, µs.
+pub const BRAKE_DELAY_US: Micros = 10_000;
+/// Default heartbeat producer time (0x1017), ms.
+pub const DEFAULT_HEARTBEAT_MS: u16 = 100;
+/// Default heartbeat consumer entry (0x1016 sub 1): node 127, 300 ms.
+pub const DEFAULT_CONSUMER: u32 = (127 << 16) | 300;
+/// Default following error window (0x6065), counts (10°).
+pub const DEFAULT_FOLLOWING_WINDOW: u32 = (COUNTS_PER_REV as u32) / 36;
+
+/// What kind of module a drive sits in (0x2000 sub 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModuleKind {
+    /// Turns about its long axis.
+    Rotary = 0,
+    /// Turns across its long axis.
+    Swing = 1,
+    /// Slides along its long axis.
+    Prismatic = 2,
+}
+
+impl ModuleKind {
+    /// Lower-case name, as in the device name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModuleKind::Rotary => "rotary",
+            ModuleKind::Swing => "swing",
+            ModuleKind::Prismatic => "prismatic",
+        }
+    }
+}
+
+impl From<kinematics::JointKind> for ModuleKind {
+    fn from(k: kinematics::JointKind) -> Self {
+        match k {
+            kinematics::JointKind::Rotary => ModuleKind::Rotary,
+            kinematics::JointKind::Swing => ModuleKind::Swing,
+            kinematics::JointKind::Prismatic => ModuleKind::Prismatic,
+        }
+    }
+}
+
+/// The fixed facts of one drive: who it is and what its module can do.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DriveSpec {
+    /// CAN node id, joint index + 1.
+    pub node: u8,
+    /// Module kind.
+    pub kind: ModuleKind,
+    /// Module size code (110, 90, 70).
+    pub size: u16,
+    /// Module serial number.
+    pub serial: u32,
+    /// Total gear ratio, motor turns per output turn.
+    pub gear_ratio: f64,
+    /// Continuous torque, N·m (0x6076 in mN·m; the unit of torque actual).
+    pub rated_torque: f64,
+    /// Short-time torque, N·m: the motor torque limit.
+    pub peak_torque: f64,
+    /// Output speed limit, rad/s.
+    pub max_speed: f64,
+    /// Lower position limit, rad.
+    pub lower: f64,
+    /// Upper position limit, rad.
+    pub upper: f64,
+    /// Inertia the position loop is tuned for, kg·m² at the output.
+    pub inertia: f64,
+    /// RPDO1/SYNC watchdog time in Operation enabled, µs.
+    pub rpdo_timeout_us: Micros,
+}
+
+impl DriveSpec {
+    /// The spec of joint `index` of `assembly`, tuned for `inertia`.
+    pub fn from_joint(
+        index: usize,
+        joint: &kinematics::Joint,
+        inertia: f64,
+        rpdo_timeout_us: Micros,
+    ) -> DriveSpec {
+        let size = joint
+            .size
+            .trim_start_matches(|c: char| !c.is_ascii_digit())
+            .parse()
+            .unwrap_or(0);
+        DriveSpec {
+            node: index as u8 + 1,
+            kind: joint.kind.into(),
+            size,
+            serial: 0x4D00_0000 + u32::from(size) * 1000 + index as u32 + 1,
+            gear_ratio: joint.gear_ratio,
+            rated_torque: joint.rated_torque,
+            peak_torque: joint.peak_torque,
+            max_speed: joint.max_speed,
+            lower: joint.lower,
+            upper: joint.upper,
+            inertia,
+            rpdo_timeout_us,
+        }
+    }
+
+    /// The manufacturer device name (0x1008), e.g. `modarm J110 swing`.
+    pub fn device_name(&self) -> String {
+        format!("modarm J{} {}", self.size, self.kind.name())
+    }
+}
+
+/// A condition of the drive's hardware that the fault injector can set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Condition {
+    /// The power stage lost its supply.
+    PowerLoss,
+    /// The position encoder reports an error.
+    Encoder,
+    /// The motor is too hot.
+    Overtemperature,
+    /// The brake does not hold.
+    BrakeFailure,
+}
+
+impl Condition {
+    /// The EMCY code the drive reports for it.
+    pub fn emcy_code(self) -> u16 {
+        match self {
+            Condition::PowerLoss => emcy_code::UNDERVOLTAGE,
+            Condition::Encoder => emcy_code::ENCODER,
+            Condition::Overtemperature => emcy_code::OVERTEMPERATURE,
+            Condition::BrakeFailure => emcy_code::BRAKE,
+        }
+    }
+
+    /// Error register bits (0x1001) besides the generic bit.
+    fn error_register(self) -> u8 {
+        match self {
+            Condition::PowerLoss => 0x04,
+            Condition::Overtemperature => 0x08,
+            Condition::Encoder | Condition::BrakeFailure => 0x80,
+        }
+    }
+
+    fn bit(self) -> u8 {
+        1 << (self as u8)
+    }
+}
+
+/// Why the drive is faulted or quick-stopped, as the API reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Trip {
+    /// A hardware condition.
+    Condition(Condition),
+    /// SYNC or RPDO1 stopped arriving in Operation enabled.
+    RpdoTimeout,
+    /// The master's heartbeat stopped.
+    HeartbeatLost,
+    /// The position lagged the demand by more than 0x6065.
+    FollowingError,
+}
+
+impl Trip {
+    /// The EMCY code of this trip.
+    pub fn emcy_code(self) -> u16 {
+        match self {
+            Trip::Condition(c) => c.emcy_code(),
+            Trip::RpdoTimeout => emcy_code::RPDO_TIMEOUT,
+            Trip::HeartbeatLost => emcy_code::HEARTBEAT,
+            Trip::FollowingError => emcy_code::FOLLOWING_ERROR,
+        }
+    }
+
+    /// snake_case name for the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            Trip::Condition(Condition::PowerLoss) => "power_loss",
+            Trip::Condition(Condition::Encoder) => "encoder",
+            Trip::Condition(Condition::Overtemperature) => "overtemperature",
+            Trip::Condition(Condition::BrakeFailure) => "brake_failure",
+            Trip::RpdoTimeout => "rpdo_timeout",
+            Trip::HeartbeatLost => "heartbeat_lost",
+            Trip::FollowingError => "following_error",
+        }
+    }
+}
+
+/// What the plant's sensors tell the drive at one step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Sense {
+    /// Output encoder reading, counts (19 bits per turn).
+    pub counts: i32,
+    /// Motor-side position at the output, rad, at the motor encoder's finer resolution.
+    pub motor_position: f64,
+    /// Torque sensor reading, N·m.
+    pub torque: f64,
+    /// Whether the brake is mechanically engaged.
+    pub brake_engaged: bool,
+}
+
+/// What the drive commands its joint's hardware to do for one step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Actuation {
+    /// Motor torque at the output, N·m, within ±peak.
+    pub torque: f64,
+    /// Whether the brake should be engaged.
+    pub brake: bool,
+}
+
+/// The position loop of cyclic synchronous position mode.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct PositionLoop {
+    /// Position demand, rad: the target, rate-limited to the speed limit.
+    demand: f64,
+    /// Velocity of the demand, rad/s, the loop's feed-forward.
+    demand_velocity: f64,
+    /// Integral of the position error, N·m; it carries gravity at rest.
+    integral: f64,
+    /// Filtered velocity estimate, rad/s.
+    velocity: f64,
+    /// Motor-side position at the previous step, to differentiate.
+    last_motor_position: Option<f64>,
+}
+
+/// One CiA 402 drive on the bus.
+#[derive(Debug, Clone)]
+pub struct Drive {
+    /// Who the drive is and what its module can do.
+    spec: DriveSpec,
+    /// NMT state; PDOs flow only in Operational.
+    nmt: NmtState,
+    /// CiA 402 power state.
+    state: Cia402State,
+    /// Controlword last applied (bit 7 edge detection needs it).
+    controlword: u16,
+    /// RPDO1 received since the last SYNC; applied at the next SYNC (CSP).
+    pending: Option<Rpdo1>,
+    /// Target position (0x607A), counts, clamped to the software limits.
+    target: i32,
+    /// Target at the SYNC before, to interpolate between the two.
+    previous_target: i32,
+    /// Time of the last SYNC, for the watchdog and the interpolation period.
+    last_sync: Option<Micros>,
+    /// Measured SYNC period, µs, the interpolation time.
+    sync_period: Micros,
+    /// Time of the last RPDO1, for the watchdog.
+    last_rpdo: Option<Micros>,
+    /// Time of the last master heartbeat, for the consumer.
+    last_master_heartbeat: Option<Micros>,
+    /// When Operation enabled was entered; the brake opens after it.
+    enabled_at: Micros,
+    /// SYNCs counted in Operational, to send TPDO2 every Nth.
+    syncs: u32,
+    /// Heartbeat producer time (0x1017), ms; 0 disables it.
+    heartbeat_ms: u16,
+    /// When the last heartbeat was sent.
+    last_heartbeat: Micros,
+    /// Heartbeat consumer entry (0x1016 sub 1): node << 16 | time ms.
+    consumer: u32,
+    /// Modes of operation (0x6060); only CSP is supported.
+    mode: i8,
+    /// Following error window (0x6065), counts.
+    following_window: u32,
+    /// Software position limits (0x607D), counts.
+    limits: (i32, i32),
+    /// Error code (0x603F): the last EMCY code or 0.
+    error_code: u16,
+    /// Error register (0x1001).
+    error_register: u8,
+    /// Hardware conditions present now, one bit per [`Condition`].
+    conditions: u8,
+    /// What tripped the drive into quick stop or fault, for the API.
+    trip: Option<Trip>,
+    /// When the fault reaction started, to bound it.
+    reaction_started: Micros,
+    /// The position loop.
+    servo: PositionLoop,
+    /// Whether the position is at the target (statusword bit 10).
+    target_reached: bool,
+    /// Whether the following error exceeds the window (statusword bit 13).
+    following_error: bool,
+    /// Whether the target was clamped by the software limits (bit 11).
+    limit_active: bool,
+    /// Last sensor readings, reported in PDOs and SDO reads.
+    sense: Sense,
+    /// The SDO server channel.
+    sdo: SdoServer,
+    /// RPDO1 frames of the wrong length, ignored and counted.
+    malformed: u64,
+    /// Whether the drive has booted (sent its boot-up) at least once.
+    booted: bool,
+    /// Whether the motor was energised at the last step, so a stop holds until the brake does.
+    torque_on: bool,
+}
+
+impl Drive {
+    /// A drive that has not booted yet; call [`Drive::boot`].
+    pub fn new(spec: DriveSpec) -> Drive {
+        let limits = (rad_to_counts(spec.lower), rad_to_counts(spec.upper));
+        Drive {
+            spec,
+            nmt: NmtState::PreOperational,
+            state: Cia402State::NotReadyToSwitchOn,
+            controlword: 0,
+            pending: None,
+            target: 0,
+            previous_target: 0,
+            last_sync: None,
+            sync_period: 2_000,
+            last_rpdo: None,
+            last_master_heartbeat: None,
+            enabled_at: 0,
+            syncs: 0,
+            heartbeat_ms: DEFAULT_HEARTBEAT_MS,
+            last_heartbeat: 0,
+            consumer: DEFAULT_CONSUMER,
+            mode: MODE_CSP,
+            following_window: DEFAULT_FOLLOWING_WINDOW,
+            limits,
+            error_code: 0,
+            error_register: 0,
+            conditions: 0,
+            trip: None,
+            reaction_started: 0,
+            servo: PositionLoop::default(),
+            target_reached: false,
+            following_error: false,
+            limit_active: false,
+            sense: Sense::default(),
+            sdo: SdoServer::new(),
+            malformed: 0,
+            booted: false,
+            torque_on: false,
+        }
+    }
+
+    /// Initialises the drive as at power-on or NMT reset and sends the boot-up.
+    pub fn boot(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
+        let fresh = Drive::new(self.spec.clone());
+        let (sense, conditions, malformed) = (self.sense, self.conditions, self.malformed);
+        *self = fresh;
+        self.sense = sense;
+        self.malformed = malformed;
+        self.conditions = conditions;
+        self.state = Cia402State::SwitchOnDisabled;
+        self.latch_target();
+        self.last_heartbeat = now;
+        self.booted = true;
+        out.push(NmtState::BootUp.heartbeat(self.spec.node));
+        // A hardware condition survives a reset: the drive comes up faulted.
+        if let Some(c) = self.first_condition() {
+            self.enter_fault(Trip::Condition(c), now, out);
+        }
+    }
+
+    /// The drive's fixed facts.
+    pub fn spec(&self) -> &DriveSpec {
+        &self.spec
+    }
+
+    /// CAN node id.
+    pub fn node(&self) -> u8 {
+        self.spec.node
+    }
+
+    /// NMT state.
+    pub fn nmt(&self) -> NmtState {
+        self.nmt
+    }
+
+    /// CiA 402 power state.
+    pub fn state(&self) -> Cia402State {
+        self.state
+    }
+
+    /// What tripped the drive, while it is in quick stop or fault because of it.
+    pub fn trip(&self) -> Option<Trip> {
+        self.trip
+    }
+
+    /// Error code (0x603F).
+    pub fn error_code(&self) -> u16 {
+        self.error_code
+    }
+
+    /// Whether the drive has sent its boot-up.
+    pub fn booted(&self) -> bool {
+        self.booted
+    }
+
+    /// RPDO1 frames ignored for their length.
+    pub fn malformed(&self) -> u64 {
+        self.malformed
+    }
+
+    /// The statusword (0x6041) as the drive reports it now.
+    pub fn statusword(&self) -> Statusword {
+        let mut w = self.state.status_bits() | Statusword::REMOTE;
+        let powered = self.conditions & Condition::PowerLoss.bit() == 0;
+        if powered
+            && matches!(
+                self.state,
+                Cia402State::ReadyToSwitchOn
+                    | Cia402State::SwitchedOn
+                    | Cia402State::OperationEnabled
+                    | Cia402State::QuickStopActive
+                    | Cia402State::FaultReactionActive
+            )
+        {
+            w |= Statusword::VOLTAGE_ENABLED;
+        }
+        if self.target_reached {
+            w |= Statusword::TARGET_REACHED;
+        }
+        if self.limit_active {
+            w |= Statusword::INTERNAL_LIMIT;
+        }
+        if self.state == Cia402State::OperationEnabled {
+            w |= Statusword::FOLLOWING_TARGET;
+        }
+        if self.following_error {
+            w |= Statusword::FOLLOWING_ERROR;
+        }
+        if self.trip.is_some() && self.state == Cia402State::QuickStopActive {
+            w |= Statusword::WARNING;
+        }
+        Statusword(w)
+    }
+
+    /// Position actual, rad, as the encoder reads it.
+    pub fn position(&self) -> f64 {
+        counts_to_rad(self.sense.counts)
+    }
+
+    /// Sets or clears a hardware condition; setting one faults the drive.
+    pub fn set_condition(
+        &mut self,
+        condition: Condition,
+        present: bool,
+        now: Micros,
+        out: &mut Vec<CanFrame>,
+    ) {
+        let was = self.conditions & condition.bit() != 0;
+        if present == was {
+            return;
+        }
+        if present {
+            self.conditions |= condition.bit();
+            if self.booted {
+                self.enter_fault(Trip::Condition(condition), now, out);
+            }
+        } else {
+            // The cause is gone, but the fault stays until the master resets it.
+            self.conditions &= !condition.bit();
+        }
+    }
+
+    fn first_condition(&self) -> Option<Condition> {
+        [
+            Condition::PowerLoss,
+            Condition::Encoder,
+            Condition::Overtemperature,
+            Condition::BrakeFailure,
+        ]
+        .into_iter()
+        .find(|c| self.conditions & c.bit() != 0)
+    }
+
+    /// Handles one frame seen on the bus, its own included; answers go to `out`.
+    pub fn on_frame(&mut self, frame: &CanFrame, now: Micros, out: &mut Vec<CanFrame>) {
+        if !self.booted {
+            return;
+        }
+        let node = self.spec.node;
+        match Cob::of(frame) {
+            Cob::Nmt => {
+                if let Ok((command, target)) = NmtCommand::decode(frame) {
+                    if target == 0 || target == node {
+                        self.on_nmt(command, now, out);
+                    }
+                }
+            }
+            Cob::Sync if self.nmt == NmtState::Operational => self.on_sync(now, out),
+            Cob::Rpdo1(n) if n == node && self.nmt == NmtState::Operational => {
+                match Rpdo1::decode(frame) {
+                    Ok(r) => {
+                        self.pending = Some(r);
+                        self.last_rpdo = Some(now);
+                    }
+                    Err(_) => self.malformed += 1,
+                }
+            }
+            Cob::SdoRx(n) if n == node && self.nmt != NmtState::Stopped => {
+                let mut sdo = std::mem::take(&mut self.sdo);
+                let mut od = Dictionary {
+                    drive: self,
+                    now,
+                    out: Vec::new(),
+                };
+                let response = sdo.handle(frame, &mut od);
+                let side = std::mem::take(&mut od.out);
+                self.sdo = sdo;
+                if let Some(r) = response {
+                    if let Ok(f) = r.frame(node) {
+                        out.push(f);
+                    }
+                }
+                out.extend(side);
+            }
+            Cob::Heartbeat(n) if n == self.consumer_node() => {
+                self.last_master_heartbeat = Some(now);
+            }
+            _ => {}
+        }
+    }
+
+    fn consumer_node(&self) -> u8 {
+        ((self.consumer >> 16) & 0x7F) as u8
+    }
+
+    fn on_nmt(&mut self, command: NmtCommand, now: Micros, out: &mut Vec<CanFrame>) {
+        match command {
+            NmtCommand::Start => self.nmt = NmtState::Operational,
+            NmtCommand::Stop => self.nmt = NmtState::Stopped,
+            NmtCommand::PreOperational => self.nmt = NmtState::PreOperational,
+            NmtCommand::ResetNode | NmtCommand::ResetCommunication => {
+                // Reset is only safe standing still: bring the joint to rest
+                // under the brake by re-initialising, which engages it.
+                self.boot(now, out);
+            }
+        }
+    }
+
+    fn on_sync(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
+        if let Some(last) = self.last_sync {
+            let period = now.saturating_sub(last);
+            if (100..=100_000).contains(&period) {
+                self.sync_period = period;
+            }
+        }
+        self.last_sync = Some(now);
+        if let Some(r) = self.pending.take() {
+            self.apply_controlword(r.controlword, now, out);
+            if self.state == Cia402State::OperationEnabled && self.enabled_at != now {
+                self.set_target(r.target_position);
+            }
+        }
+        let node = self.spec.node;
+        out.push(
+            Tpdo1 {
+                statusword: self.statusword().0,
+                position_actual: self.sense.counts,
+                torque_actual: self.torque_per_mille(),
+            }
+            .frame(node),
+        );
+        self.syncs = self.syncs.wrapping_add(1);
+        if self.syncs.is_multiple_of(TPDO2_EVERY) {
+            out.push(
+                Tpdo2 {
+                    velocity_actual: self.velocity_counts(),
+                    error_code: self.error_code,
+                }
+                .frame(node),
+            );
+        }
+    }
+
+    fn torque_per_mille(&self) -> i16 {
+        let pm = (self.sense.torque / self.spec.rated_torque * 1000.0).round();
+        pm.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
+    }
+
+    fn velocity_counts(&self) -> i32 {
+        rad_to_counts(self.servo.velocity)
+    }
+
+    fn set_target(&mut self, counts: i32) {
+        let clamped = counts.clamp(self.limits.0, self.limits.1);
+        self.limit_active = clamped != counts;
+        self.previous_target = self.target;
+        self.target = clamped;
+    }
+
+    /// Latches the target and the demand to the actual position, so a stale target can never cause a jump.
+    fn latch_target(&mut self) {
+        self.target = self.sense.counts;
+        self.previous_target = self.sense.counts;
+        self.servo.demand = counts_to_rad(self.sense.counts);
+        self.servo.demand_velocity = 0.0;
+        self.servo.integral = 0.0;
+    }
+
+    /// Runs the power state machine for one controlword.
+    fn apply_controlword(&mut self, word: u16, now: Micros, out: &mut Vec<CanFrame>) {
+        let rising_reset = word & Controlword::FAULT_RESET != 0
+            && self.controlword & Controlword::FAULT_RESET == 0;
+        self.controlword = word;
+        use Cia402State as S;
+        use DeviceCommand as C;
+        if self.state == S::Fault {
+            if rising_reset {
+                if let Some(c) = self.first_condition() {
+                    // The cause persists: stay faulted and say so again.
+                    self.emcy(c.emcy_code(), out);
+                } else {
+                    self.state = S::SwitchOnDisabled;
+                    self.clear_error(out);
+                }
+            }
+            return;
+        }
+        let command = Controlword(word & !Controlword::FAULT_RESET).command();
+        let powered = self.conditions & Condition::PowerLoss.bit() == 0;
+        let next = match (self.state, command) {
+            (S::SwitchOnDisabled, C::Shutdown) if powered => S::ReadyToSwitchOn,
+            (S::ReadyToSwitchOn, C::SwitchOn) if powered => S::SwitchedOn,
+            (S::ReadyToSwitchOn, C::DisableVoltage | C::QuickStop) => S::SwitchOnDisabled,
+            (S::SwitchedOn, C::EnableOperation) if self.mode == MODE_CSP => S::OperationEnabled,
+            (S::SwitchedOn, C::Shutdown) => S::ReadyToSwitchOn,
+            (S::SwitchedOn, C::DisableVoltage | C::QuickStop) => S::SwitchOnDisabled,
+            (S::OperationEnabled, C::SwitchOn) => S::SwitchedOn,
+            (S::OperationEnabled, C::Shutdown) => S::ReadyToSwitchOn,
+            (S::OperationEnabled, C::DisableVoltage) => S::SwitchOnDisabled,
+            (S::OperationEnabled, C::QuickStop) => S::QuickStopActive,
+            // Transition 16 (quick stop → enabled) is not offered: after a
+            // quick stop nothing resumes without a fresh enable sequence.
+            (S::QuickStopActive, C::DisableVoltage | C::Shutdown) => S::SwitchOnDisabled,
+            (s, _) => s,
+        };
+        if next == self.state {
+            return;
+        }
+        if next == S::OperationEnabled {
+            self.latch_target();
+            self.enabled_at = now;
+            // The watchdogs start counting from the enable, not from old frames.
+            self.last_sync = Some(now);
+            self.last_rpdo = Some(now);
+            if self.last_master_heartbeat.is_none_or(|t| t < now) {
+                self.last_master_heartbeat = Some(now);
+            }
+        }
+        if self.state == S::QuickStopActive && next == S::SwitchOnDisabled && self.trip.is_some() {
+            self.clear_error(out);
+        }
+        self.state = next;
+    }
+
+    fn clear_error(&mut self, out: &mut Vec<CanFrame>) {
+        self.trip = None;
+        self.error_code = 0;
+        self.error_register = 0;
+        self.emcy(emcy_code::NO_ERROR, out);
+    }
+
+    fn emcy(&mut self, code: u16, out: &mut Vec<CanFrame>) {
+        out.push(
+            Emcy {
+                error_code: code,
+                error_register: self.error_register,
+                vendor: [0; 5],
+            }
+            .frame(self.spec.node),
+        );
+    }
+
+    fn set_error(&mut self, trip: Trip, out: &mut Vec<CanFrame>) {
+        let bits = match trip {
+            Trip::Condition(c) => c.error_register(),
+            Trip::RpdoTimeout | Trip::HeartbeatLost => 0x10,
+            Trip::FollowingError => 0x80,
+        };
+        self.trip = Some(trip);
+        self.error_code = trip.emcy_code();
+        self.error_register |= 0x01 | bits;
+        self.emcy(self.error_code, out);
+    }
+
+    /// A fault: fault reaction (a controlled stop where the hardware allows) and then Fault.
+    fn enter_fault(&mut self, trip: Trip, now: Micros, out: &mut Vec<CanFrame>) {
+        self.set_error(trip, out);
+        let moving = matches!(
+            self.state,
+            Cia402State::OperationEnabled | Cia402State::QuickStopActive
+        );
+        self.state = if moving {
+            self.reaction_started = now;
+            Cia402State::FaultReactionActive
+        } else {
+            Cia402State::Fault
+        };
+    }
+
+    /// A watchdog: quick stop, EMCY, and wait for the master.
+    fn trip_quick_stop(&mut self, trip: Trip, out: &mut Vec<CanFrame>) {
+        self.set_error(trip, out);
+        self.state = Cia402State::QuickStopActive;
+    }
+
+    /// Advances the drive by one plant step of `dt` seconds ending at `now`.
+    pub fn step(
+        &mut self,
+        now: Micros,
+        dt: f64,
+        sense: Sense,
+        out: &mut Vec<CanFrame>,
+    ) -> Actuation {
+        self.sense = sense;
+        if !self.booted {
+            return Actuation {
+                torque: 0.0,
+                brake: true,
+            };
+        }
+        self.heartbeat(now, out);
+        self.watchdogs(now, out);
+        self.estimate_velocity(dt);
+        let actuation = self.control(now, dt);
+        if self.state == Cia402State::FaultReactionActive
+            && (sense.brake_engaged
+                || now.saturating_sub(self.reaction_started) > 2 * BRAKE_DELAY_US)
+        {
+            self.state = Cia402State::Fault;
+        }
+        actuation
+    }
+
+    fn heartbeat(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
+        if self.heartbeat_ms == 0 {
+            return;
+        }
+        let period = Micros::from(self.heartbeat_ms) * 1000;
+        if now.saturating_sub(self.last_heartbeat) >= period {
+            self.last_heartbeat = now;
+            out.push(self.nmt.heartbeat(self.spec.node));
+        }
+    }
+
+    fn watchdogs(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
+        if self.state != Cia402State::OperationEnabled {
+            return;
+        }
+        let late =
+            |t: Option<Micros>, limit: Micros| t.is_none_or(|t| now.saturating_sub(t) > limit);
+        if late(self.last_sync, self.spec.rpdo_timeout_us)
+            || late(self.last_rpdo, self.spec.rpdo_timeout_us)
+        {
+            self.trip_quick_stop(Trip::RpdoTimeout, out);
+            return;
+        }
+        let consumer_ms = Micros::from((self.consumer & 0xFFFF) as u16);
+        if consumer_ms != 0 && late(self.last_master_heartbeat, consumer_ms * 1000) {
+            self.trip_quick_stop(Trip::HeartbeatLost, out);
+            return;
+        }
+        let error = (counts_to_rad(self.sense.counts) - self.servo.demand).abs();
+        self.following_error = error > counts_to_rad(self.following_window as i32);
+        if self.following_error {
+            self.enter_fault(Trip::FollowingError, now, out);
+        }
+    }
+
+    fn estimate_velocity(&mut self, dt: f64) {
+        let p = self.sense.motor_position;
+        if let Some(last) = self.servo.last_motor_position {
+            if dt > 0.0 {
+                // First-order low-pass at about 300 Hz against quantization noise.
+                let raw = (p - last) / dt;
+                let alpha = (dt * 2.0 * std::f64::consts::PI * 300.0).min(1.0);
+                self.servo.velocity += alpha * (raw - self.servo.velocity);
+            }
+        }
+        self.servo.last_motor_position = Some(p);
+    }
+
+    /// The CSP position loop and the stopping ramps.
+    fn control(&mut self, now: Micros, dt: f64) -> Actuation {
+        use Cia402State as S;
+        // Without power or a position reading the motor cannot be driven;
+        // only the power-off brake can stop the joint.
+        let drivable =
+            self.conditions & (Condition::PowerLoss.bit() | Condition::Encoder.bit()) == 0;
+        let q = counts_to_rad(self.sense.counts);
+        let vmax = self.spec.max_speed;
+        let actuation = match self.state {
+            S::OperationEnabled if drivable => {
+                if now.saturating_sub(self.enabled_at) >= BRAKE_DELAY_US {
+                    // CSP: interpolate between the last two targets over the
+                    // SYNC period, limited to the module's speed. While the
+                    // brake is still opening the demand stays where it was.
+                    let since = self
+                        .last_sync
+                        .map_or(0, |t| now.saturating_sub(t))
+                        .min(self.sync_period) as f64;
+                    let frac = since / self.sync_period as f64;
+                    let a = counts_to_rad(self.previous_target);
+                    let b = counts_to_rad(self.target);
+                    let goal = a + (b - a) * frac;
+                    let wanted = ((goal - self.servo.demand) / dt).clamp(-vmax, vmax);
+                    self.servo.demand_velocity = wanted;
+                    self.servo.demand += wanted * dt;
+                }
+                self.target_reached = (counts_to_rad(self.target) - q).abs() < 1e-3
+                    && self.servo.velocity.abs() < 0.01;
+                Actuation {
+                    torque: self.servo_torque(q, dt),
+                    brake: false,
+                }
+            }
+            S::QuickStopActive | S::FaultReactionActive
+                if drivable && self.torque_on && !self.sense.brake_engaged =>
+            {
+                // Decelerate on the quick-stop ramp while the brake closes;
+                // once it holds, the motor lets go.
+                let decel = 10.0 * vmax * dt;
+                let v = self.servo.demand_velocity;
+                self.servo.demand_velocity = if v.abs() <= decel {
+                    0.0
+                } else {
+                    v - decel * v.signum()
+                };
+                self.servo.demand += self.servo.demand_velocity * dt;
+                self.target_reached = false;
+                Actuation {
+                    torque: self.servo_torque(q, dt),
+                    brake: true,
+                }
+            }
+            S::SwitchedOn | S::ReadyToSwitchOn | S::SwitchOnDisabled
+                if drivable && self.torque_on && !self.sense.brake_engaged =>
+            {
+                // Just left Operation enabled: hold still until the brake holds.
+                self.servo.demand_velocity = 0.0;
+                Actuation {
+                    torque: self.servo_torque(q, dt),
+                    brake: true,
+                }
+            }
+            _ => {
+                self.target_reached = self.state == S::QuickStopActive;
+                self.servo.integral = 0.0;
+                self.servo.demand = q;
+                self.servo.demand_velocity = 0.0;
+                Actuation {
+                    torque: 0.0,
+                    brake: true,
+                }
+            }
+        };
+        self.torque_on = actuation.torque != 0.0 || !actuation.brake;
+        actuation
+    }
+
+    /// PID with velocity feed-forward, poles placed at the loop bandwidth for the tuned inertia.
+    fn servo_torque(&mut self, q: f64, dt: f64) -> f64 {
+        let j = self.spec.inertia.max(1e-3);
+        let w = 2.0 * std::f64::consts::PI * SERVO_BANDWIDTH_HZ;
+        let (kp, kd, ki) = (3.0 * j * w * w, 3.0 * j * w, j * w * w * w);
+        let peak = self.spec.peak_torque;
+        let e = self.servo.demand - q;
+        self.servo.integral = (self.servo.integral + ki * e * dt).clamp(-peak, peak);
+        let u =
+            kp * e + kd * (self.servo.demand_velocity - self.servo.velocity) + self.servo.integral;
+        u.clamp(-peak, peak)
+    }
+}
+
+/// Bandwidth of the position loop, Hz (a triple pole there).
+pub const SERVO_BANDWIDTH_HZ: f64 = 15.0;
+
+/// The object dictionary of one drive, seen through the SDO server.
+struct Dictionary<'a> {
+    /// The drive whose objects these are.
+    drive: &'a mut Drive,
+    /// When the request arrived, for state changes it causes.
+    now: Micros,
+    /// Frames a write causes (EMCY), sent after the SDO answer.
+    out: Vec<CanFrame>,
+}
+
+fn gcd(a: u32, b: u32) -> u32 {
+    if b == 0 {
+        a.max(1)
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+impl ObjectDictionary for Dictionary<'_> {
+    fn read(&self, index: u16, sub: u8) -> Result<Vec<u8>, u32> {
+        let d = &*self.drive;
+        let s = &d.spec;
+        let u8v = |v: u8| vec![v];
+        let u16v = |v: u16| v.to_le_bytes().to_vec();
+        let u32v = |v: u32| v.to_le_bytes().to_vec();
+        let i32v = |v: i32| v.to_le_bytes().to_vec();
+        let gear_motor = (s.gear_ratio * 1000.0).round() as u32;
+        let g = gcd(gear_motor, 1000);
+        let value = match (index, sub) {
+            (od::DEVICE_TYPE, 0) => u32v(DEVICE_TYPE),
+            (od::ERROR_REGISTER, 0) => u8v(d.error_register),
+            (od::DEVICE_NAME, 0) => s.device_name().into_bytes(),
+            (od::CONSUMER_HEARTBEAT, 0) => u8v(1),
+            (od::CONSUMER_HEARTBEAT, 1) => u32v(d.consumer),
+            (od::PRODUCER_HEARTBEAT, 0) => u16v(d.heartbeat_ms),
+            (od::IDENTITY, 0) => u8v(4),
+            (od::IDENTITY, 1) => u32v(VENDOR_ID),
+            (od::IDENTITY, 2) => u32v(u32::from(s.size)),
+            (od::IDENTITY, 3) => u32v(1),
+            (od::IDENTITY, 4) => u32v(s.serial),
+            (od::RPDO1_MAPPING, 0) => u8v(2),
+            (od::RPDO1_MAPPING, 1) => u32v(0x6040_0010),
+            (od::RPDO1_MAPPING, 2) => u32v(0x607A_0020),
+            (od::TPDO1_MAPPING, 0) => u8v(3),
+            (od::TPDO1_MAPPING, 1) => u32v(0x6041_0010),
+            (od::TPDO1_MAPPING, 2) => u32v(0x6064_0020),
+            (od::TPDO1_MAPPING, 3) => u32v(0x6077_0010),
+            (TPDO2_MAPPING, 0) => u8v(2),
+            (TPDO2_MAPPING, 1) => u32v(0x606C_0020),
+            (TPDO2_MAPPING, 2) => u32v(0x603F_0010),
+            (od::MODULE, 0) => u8v(4),
+            (od::MODULE, 1) => u8v(s.kind as u8),
+            (od::MODULE, 2) => u16v(s.size),
+            (od::MODULE, 3) => u32v(s.serial),
+            (od::MODULE, 4) => u32v(gear_motor),
+            (od::ERROR_CODE, 0) => u16v(d.error_code),
+            (od::CONTROLWORD, 0) => u16v(d.controlword),
+            (od::STATUSWORD, 0) => u16v(d.statusword().0),
+            (od::MODES_OF_OPERATION, 0) => vec![d.mode as u8],
+            (od::MODES_OF_OPERATION_DISPLAY, 0) => vec![d.mode as u8],
+            (od::POSITION_ACTUAL, 0) => i32v(d.sense.counts),
+            (od::FOLLOWING_ERROR_WINDOW, 0) => u32v(d.following_window),
+            (od::VELOCITY_ACTUAL, 0) => i32v(d.velocity_counts()),
+            (od::RATED_TORQUE, 0) => u32v((s.rated_torque * 1000.0).round() as u32),
+            (od::TORQUE_ACTUAL, 0) => d.torque_per_mille().to_le_bytes().to_vec(),
+            (od::TARGET_POSITION, 0) => i32v(d.target),
+            (od::SOFTWARE_POSITION_LIMIT, 0) => u8v(2),
+            (od::SOFTWARE_POSITION_LIMIT, 1) => i32v(d.limits.0),
+            (od::SOFTWARE_POSITION_LIMIT, 2) => i32v(d.limits.1),
+            (od::ENCODER_RESOLUTION, 0) => u8v(2),
+            (od::ENCODER_RESOLUTION, 1) => u32v(COUNTS_PER_REV as u32),
+            (od::ENCODER_RESOLUTION, 2) => u32v(1),
+            (od::GEAR_RATIO, 0) => u8v(2),
+            (od::GEAR_RATIO, 1) => u32v(gear_motor / g),
+            (od::GEAR_RATIO, 2) => u32v(1000 / g),
+            (i, _) if OBJECTS.contains(&i) => return Err(sdo_abort::NO_SUB_INDEX),
+            _ => return Err(sdo_abort::NO_OBJECT),
+        };
+        Ok(value)
+    }
+
+    fn write(&mut self, index: u16, sub: u8, data: &[u8]) -> Result<(), u32> {
+        let current = self.read(index, sub)?;
+        let writable = matches!(
+            (index, sub),
+            (od::CONSUMER_HEARTBEAT, 1)
+                | (od::PRODUCER_HEARTBEAT, 0)
+                | (od::CONTROLWORD, 0)
+                | (od::MODES_OF_OPERATION, 0)
+                | (od::FOLLOWING_ERROR_WINDOW, 0)
+                | (od::TARGET_POSITION, 0)
+                | (od::SOFTWARE_POSITION_LIMIT, 1)
+                | (od::SOFTWARE_POSITION_LIMIT, 2)
+        );
+        if !writable {
+            return Err(sdo_abort::READ_ONLY);
+        }
+        if data.len() != current.len() {
+            return Err(sdo_abort::LENGTH_MISMATCH);
+        }
+        let u16v = || u16::from_le_bytes([data[0], data[1]]);
+        let u32v = || u32::from_le_bytes([data[0], data[1], data[2], data[3]]);
+        let i32v = || i32::from_le_bytes([data[0], data[1], data[2], data[3]]);
+        let d = &mut *self.drive;
+        match (index, sub) {
+            (od::CONSUMER_HEARTBEAT, 1) => d.consumer = u32v(),
+            (od::PRODUCER_HEARTBEAT, 0) => d.heartbeat_ms = u16v(),
+            (od::CONTROLWORD, 0) => {
+                let now = self.now;
+                d.apply_controlword(u16v(), now, &mut self.out);
+            }
+            (od::MODES_OF_OPERATION, 0) => {
+                if data[0] as i8 != MODE_CSP {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                d.mode = MODE_CSP;
+            }
+            (od::FOLLOWING_ERROR_WINDOW, 0) => {
+                let v = u32v();
+                if v == 0 || v > COUNTS_PER_REV as u32 {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                d.following_window = v;
+            }
+            (od::TARGET_POSITION, 0) => {
+                let v = i32v();
+                if v < d.limits.0 || v > d.limits.1 {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                if d.state == Cia402State::OperationEnabled {
+                    d.set_target(v);
+                }
+            }
+            (od::SOFTWARE_POSITION_LIMIT, s) => {
+                let v = i32v();
+                let (lo, hi) = (rad_to_counts(d.spec.lower), rad_to_counts(d.spec.upper));
+                // Limits may be narrowed, never widened past the module's travel.
+                if v < lo || v > hi || (s == 1 && v > d.limits.1) || (s == 2 && v < d.limits.0) {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                if s == 1 {
+                    d.limits.0 = v;
+                } else {
+                    d.limits.1 = v;
+                }
+            }
+            _ => return Err(sdo_abort::READ_ONLY),
+        }
+        Ok(())
+    }
+}
+
+/// TPDO2 mapping record (0x1A01).
+const TPDO2_MAPPING: u16 = 0x1A01;
+
+/// Every object index the dictionary holds, to tell "no sub-index" from "no object".
+const OBJECTS: &[u16] = &[
+    od::DEVICE_TYPE,
+    od::ERROR_REGISTER,
+    od::DEVICE_NAME,
+    od::CONSUMER_HEARTBEAT,
+    od::PRODUCER_HEARTBEAT,
+    od::IDENTITY,
+    od::RPDO1_MAPPING,
+    od::TPDO1_MAPPING,
+    TPDO2_MAPPING,
+    od::MODULE,
+    od::ERROR_CODE,
+    od::CONTROLWORD,
+    od::STATUSWORD,
+    od::MODES_OF_OPERATION,
+    od::MODES_OF_OPERATION_DISPLAY,
+    od::POSITION_ACTUAL,
+    od::FOLLOWING_ERROR_WINDOW,
+    od::VELOCITY_ACTUAL,
+    od::RATED_TORQUE,
+    od::TORQUE_ACTUAL,
+    od::TARGET_POSITION,
+    od::SOFTWARE_POSITION_LIMIT,
+    od::ENCODER_RESOLUTION,
+    od::GEAR_RATIO,
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::canopen::{SdoRequest, SdoResponse};
+
+    fn spec() -> DriveSpec {
+        DriveSpec {
+            node: 2,
+            kind: ModuleKind::Swing,
+            size: 110,
+            serial: 42,
+            gear_ratio: 160.0,
+            rated_torque: 90.0,
+            peak_torque: 160.0,
+            max_speed: 1.57,
+            lower: -3.0,
+            upper: 3.0,
+            inertia: 1.0,
+            rpdo_timeout_us: 20_000,
+        }
+    }
+
+    /// A drive on a bench: frames in, frames out, time in µs.
+    struct Bench {
+        drive: Drive,
+        now: Micros,
+        out: Vec<CanFrame>,
+        sense: Sense,
+    }
+
+    impl Bench {
+        fn new() -> Bench {
+            let mut b = Bench {
+                drive: Drive::new(spec()),
+                now: 0,
+                out: Vec::new(),
+                sense: Sense {
+                    counts: 1000,
+                    brake_engaged: true,
+                    ..Sense::default()
+                },
+            };
+            b.drive.step(0, 0.0, b.sense, &mut Vec::new());
+            b.drive.boot(0, &mut b.out);
+            b
+        }
+
+        fn frame(&mut self, f: CanFrame) -> Vec<CanFrame> {
+            self.out.clear();
+            self.drive.on_frame(&f, self.now, &mut self.out);
+            self.out.clone()
+        }
+
+        fn cycle(&mut self, cw: u16, target: i32) -> Vec<CanFrame> {
+            let node = self.drive.node();
+            self.frame(
+                Rpdo1 {
+                    controlword: cw,
+                    target_position: target,
+                }
+                .frame(node),
+            );
+            self.advance(2_000);
+            self.frame(proto::canopen::sync_frame())
+        }
+
+        fn advance(&mut self, us: Micros) -> Vec<CanFrame> {
+            let mut out = Vec::new();
+            let end = self.now + us;
+            while self.now < end {
+                self.now += 500;
+                self.drive.step(self.now, 0.0005, self.sense, &mut out);
+            }
+            out
+        }
+
+        fn enable(&mut self) {
+            self.frame(NmtCommand::Start.frame(0));
+            for cw in [0x06, 0x07, 0x0F] {
+                self.cycle(cw, 0);
+            }
+            assert_eq!(self.drive.state(), Cia402State::OperationEnabled);
+        }
+
+        fn sdo(&mut self, r: SdoRequest) -> SdoResponse {
+            let f = r.frame(self.drive.node()).unwrap();
+            let out = self.frame(f);
+            SdoResponse::decode(&out[0]).unwrap()
+        }
+    }
+
+    fn emcy_codes(frames: &[CanFrame]) -> Vec<u16> {
+        frames
+            .iter()
+            .filter(|f| matches!(Cob::of(f), Cob::Emcy(_)))
+            .map(|f| Emcy::decode(f).unwrap().error_code)
+            .collect()
+    }
+
+    #[test]
+    fn boots_pre_operational_and_sends_boot_up() {
+        let b = Bench::new();
+        assert_eq!(b.out.len(), 1);
+        assert_eq!(b.out[0].can_id, 0x702);
+        assert_eq!(b.out[0].payload(), &[0x00]);
+        assert_eq!(b.drive.nmt(), NmtState::PreOperational);
+        assert_eq!(b.drive.state(), Cia402State::SwitchOnDisabled);
+    }
+
+    #[test]
+    fn nmt_addresses_this_node_or_all_and_pdos_need_operational() {
+        let mut b = Bench::new();
+        assert!(
+            b.frame(proto::canopen::sync_frame()).is_empty(),
+            "no TPDO in pre-operational"
+        );
+        b.frame(NmtCommand::Start.frame(3));
+        assert_eq!(b.drive.nmt(), NmtState::PreOperational);
+        b.frame(NmtCommand::Start.frame(2));
+        assert_eq!(b.drive.nmt(), NmtState::Operational);
+        let tpdo = b.frame(proto::canopen::sync_frame());
+        assert_eq!(tpdo[0].can_id, 0x182);
+        // Switch on disabled (0x40) and remote (0x200); position 1000; torque 0.
+        assert_eq!(tpdo[0].payload(), &[0x40, 0x02, 0xE8, 0x03, 0, 0, 0, 0]);
+        b.frame(NmtCommand::Stop.frame(0));
+        assert_eq!(b.drive.nmt(), NmtState::Stopped);
+        let hb = b.advance(100_000);
+        assert_eq!(
+            hb.last().unwrap().payload(),
+            &[0x04],
+            "heartbeat says stopped"
+        );
+    }
+
+    #[test]
+    fn heartbeat_follows_0x1017() {
+        let mut b = Bench::new();
+        let hb = b.advance(1_000_000);
+        assert_eq!(hb.len(), 10);
+        assert!(hb
+            .iter()
+            .all(|f| f.can_id == 0x702 && f.payload() == [0x7F]));
+        let r = b.sdo(SdoRequest::Download {
+            index: 0x1017,
+            sub: 0,
+            data: 50u16.to_le_bytes().to_vec(),
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Download {
+                index: 0x1017,
+                sub: 0
+            }
+        );
+        assert_eq!(b.advance(1_000_000).len(), 20);
+    }
+
+    #[test]
+    fn enable_sequence_walks_the_state_machine_and_latches_target() {
+        let mut b = Bench::new();
+        b.frame(NmtCommand::Start.frame(0));
+        let sw = |f: &[CanFrame]| Tpdo1::decode(&f[0]).unwrap().statusword;
+        assert_eq!(sw(&b.cycle(0x06, 0)), 0x0231);
+        assert_eq!(sw(&b.cycle(0x07, 0)), 0x0233);
+        let enabled = sw(&b.cycle(0x0F, -50_000));
+        assert_eq!(enabled & 0x6F, 0x27);
+        assert_ne!(enabled & Statusword::FOLLOWING_TARGET, 0);
+        // The stale target of the enabling RPDO was not taken: the target is the actual position.
+        let r = b.sdo(SdoRequest::Upload {
+            index: 0x607A,
+            sub: 0,
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                index: 0x607A,
+                sub: 0,
+                data: 1000i32.to_le_bytes().to_vec()
+            }
+        );
+        let a = b.drive.step(b.now + 500, 0.0005, b.sense, &mut Vec::new());
+        assert!(!a.brake, "the brake opens in operation enabled");
+    }
+
+    #[test]
+    fn transitions_follow_the_cia402_table() {
+        use Cia402State as S;
+        // (commands to reach the state, command, expected state)
+        let table: &[(&[u16], u16, S)] = &[
+            (&[], 0x07, S::SwitchOnDisabled),
+            (&[], 0x0F, S::SwitchOnDisabled),
+            (&[0x06], 0x00, S::SwitchOnDisabled),
+            (&[0x06], 0x02, S::SwitchOnDisabled),
+            (&[0x06], 0x0F, S::ReadyToSwitchOn),
+            (&[0x06, 0x07], 0x06, S::ReadyToSwitchOn),
+            (&[0x06, 0x07], 0x00, S::SwitchOnDisabled),
+            (&[0x06, 0x07, 0x0F], 0x07, S::SwitchedOn),
+            (&[0x06, 0x07, 0x0F], 0x06, S::ReadyToSwitchOn),
+            (&[0x06, 0x07, 0x0F], 0x00, S::SwitchOnDisabled),
+            (&[0x06, 0x07, 0x0F], 0x02, S::QuickStopActive),
+            (&[0x06, 0x07, 0x0F, 0x02], 0x0F, S::QuickStopActive),
+            (&[0x06, 0x07, 0x0F, 0x02], 0x00, S::SwitchOnDisabled),
+            (&[0x06, 0x07, 0x0F, 0x02], 0x06, S::SwitchOnDisabled),
+        ];
+        for (path, cw, expected) in table {
+            let mut b = Bench::new();
+            b.frame(NmtCommand::Start.frame(0));
+            for c in path.iter() {
+                b.cycle(*c, 1000);
+            }
+            b.cycle(*cw, 1000);
+            assert_eq!(b.drive.state(), *expected, "{path:x?} then {cw:#x}");
+        }
+    }
+
+    #[test]
+    fn rpdo_timeout_quick_stops_brakes_and_never_resumes_by_itself() {
+        let mut b = Bench::new();
+        b.enable();
+        b.sense.brake_engaged = false;
+        let out = b.advance(25_000);
+        assert_eq!(b.drive.state(), Cia402State::QuickStopActive);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::RPDO_TIMEOUT]);
+        let emcy = out.iter().find(|f| f.can_id == 0x82).unwrap();
+        assert_eq!(emcy.payload()[..3], [0x50, 0x82, 0x11]);
+        let a = b.drive.step(b.now + 500, 0.0005, b.sense, &mut Vec::new());
+        assert!(a.brake);
+        // The master comes back still asking for enable: nothing moves.
+        b.cycle(0x0F, 1000);
+        b.cycle(0x0F, 1000);
+        assert_eq!(b.drive.state(), Cia402State::QuickStopActive);
+        let out = b.cycle(0x00, 1000);
+        assert_eq!(b.drive.state(), Cia402State::SwitchOnDisabled);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::NO_ERROR]);
+        for cw in [0x06, 0x07, 0x0F] {
+            b.cycle(cw, 1000);
+        }
+        assert_eq!(b.drive.state(), Cia402State::OperationEnabled);
+    }
+
+    #[test]
+    fn master_heartbeat_loss_quick_stops() {
+        let mut b = Bench::new();
+        b.enable();
+        let hb = NmtState::Operational.heartbeat(MASTER_NODE);
+        let mut emcys = Vec::new();
+        for i in 0..200 {
+            if i < 50 && i % 50 == 0 {
+                b.frame(hb);
+            }
+            let out = b.cycle(0x0F, 1000);
+            emcys.extend(emcy_codes(&out));
+            emcys.extend(emcy_codes(&b.out));
+        }
+        assert_eq!(b.drive.state(), Cia402State::QuickStopActive);
+        assert_eq!(b.drive.error_code(), emcy_code::HEARTBEAT);
+    }
+
+    #[test]
+    fn a_fault_reacts_then_faults_and_resets_only_on_a_rising_edge_without_cause() {
+        let mut b = Bench::new();
+        b.enable();
+        b.sense.brake_engaged = false;
+        let mut out = Vec::new();
+        b.drive
+            .set_condition(Condition::Overtemperature, true, b.now, &mut out);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::OVERTEMPERATURE]);
+        assert_eq!(b.drive.state(), Cia402State::FaultReactionActive);
+        b.sense.brake_engaged = true;
+        b.cycle(0x0F, 1000);
+        assert_eq!(b.drive.state(), Cia402State::Fault);
+        let out = b.cycle(0x80, 1000);
+        assert_eq!(
+            b.drive.state(),
+            Cia402State::Fault,
+            "the cause is still there"
+        );
+        assert_eq!(emcy_codes(&out), vec![emcy_code::OVERTEMPERATURE]);
+        b.drive
+            .set_condition(Condition::Overtemperature, false, b.now, &mut Vec::new());
+        b.cycle(0x80, 1000);
+        assert_eq!(
+            b.drive.state(),
+            Cia402State::Fault,
+            "bit 7 held high is no edge"
+        );
+        b.cycle(0x00, 1000);
+        let out = b.cycle(0x80, 1000);
+        assert_eq!(b.drive.state(), Cia402State::SwitchOnDisabled);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::NO_ERROR]);
+    }
+
+    #[test]
+    fn power_loss_cuts_torque_at_once() {
+        let mut b = Bench::new();
+        b.enable();
+        b.sense.brake_engaged = false;
+        let mut out = Vec::new();
+        b.drive
+            .set_condition(Condition::PowerLoss, true, b.now, &mut out);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::UNDERVOLTAGE]);
+        let a = b.drive.step(b.now + 500, 0.0005, b.sense, &mut Vec::new());
+        assert_eq!(
+            a,
+            Actuation {
+                torque: 0.0,
+                brake: true
+            }
+        );
+        assert_eq!(b.drive.statusword().0 & Statusword::VOLTAGE_ENABLED, 0);
+    }
+
+    #[test]
+    fn object_dictionary_answers_and_aborts_at_byte_level() {
+        let mut b = Bench::new();
+        let up = |b: &mut Bench, index, sub| b.sdo(SdoRequest::Upload { index, sub });
+        assert_eq!(
+            up(&mut b, 0x1000, 0),
+            SdoResponse::Upload {
+                index: 0x1000,
+                sub: 0,
+                data: vec![0x92, 0x01, 0x02, 0x00]
+            }
+        );
+        assert_eq!(
+            up(&mut b, 0x1018, 2),
+            SdoResponse::Upload {
+                index: 0x1018,
+                sub: 2,
+                data: 110u32.to_le_bytes().to_vec()
+            }
+        );
+        assert_eq!(
+            up(&mut b, 0x2000, 1),
+            SdoResponse::Upload {
+                index: 0x2000,
+                sub: 1,
+                data: vec![1]
+            }
+        );
+        assert_eq!(
+            up(&mut b, 0x1008, 0),
+            SdoResponse::UploadInitiate {
+                index: 0x1008,
+                sub: 0,
+                size: 17
+            }
+        );
+        let abort = |index, sub, code| SdoResponse::Abort { index, sub, code };
+        assert_eq!(
+            up(&mut b, 0x1234, 0),
+            abort(0x1234, 0, sdo_abort::NO_OBJECT)
+        );
+        assert_eq!(
+            up(&mut b, 0x1018, 9),
+            abort(0x1018, 9, sdo_abort::NO_SUB_INDEX)
+        );
+        let write = |b: &mut Bench, index, sub, data: Vec<u8>| {
+            b.sdo(SdoRequest::Download { index, sub, data })
+        };
+        assert_eq!(
+            write(&mut b, 0x6041, 0, vec![0, 0]),
+            abort(0x6041, 0, sdo_abort::READ_ONLY)
+        );
+        assert_eq!(
+            write(&mut b, 0x6060, 0, vec![1]),
+            abort(0x6060, 0, sdo_abort::VALUE_RANGE)
+        );
+        assert_eq!(
+            write(&mut b, 0x6060, 0, vec![8]),
+            SdoResponse::Download {
+                index: 0x6060,
+                sub: 0
+            }
+        );
+        assert_eq!(
+            write(&mut b, 0x1017, 0, vec![1]),
+            abort(0x1017, 0, sdo_abort::LENGTH_MISMATCH)
+        );
+        let beyond = rad_to_counts(3.5).to_le_bytes().to_vec();
+        assert_eq!(
+            write(&mut b, 0x607D, 2, beyond),
+            abort(0x607D, 2, sdo_abort::VALUE_RANGE)
+        );
+        // A controlword written by SDO acts at once.
+        assert_eq!(
+            write(&mut b, 0x6040, 0, vec![0x06, 0]),
+            SdoResponse::Download {
+                index: 0x6040,
+                sub: 0
+            }
+        );
+        assert_eq!(b.drive.state(), Cia402State::ReadyToSwitchOn);
+        assert_eq!(
+            up(&mut b, 0x6091, 1),
+            SdoResponse::Upload {
+                index: 0x6091,
+                sub: 1,
+                data: 160u32.to_le_bytes().to_vec()
+            }
+        );
+    }
+
+    #[test]
+    fn wrong_length_rpdo_is_ignored_and_counted() {
+        let mut b = Bench::new();
+        b.enable();
+        let bad = CanFrame::new(0x202, &[0x00, 0x00, 0x01]).unwrap();
+        b.frame(bad);
+        b.advance(2_000);
+        b.frame(proto::canopen::sync_frame());
+        assert_eq!(b.drive.malformed(), 1);
+        assert_eq!(b.drive.state(), Cia402State::OperationEnabled);
+    }
+
+    #[test]
+    fn targets_are_clamped_to_the_software_limits() {
+        let mut b = Bench::new();
+        b.enable();
+        b.cycle(0x0F, i32::MAX);
+        b.cycle(0x0F, i32::MAX);
+        let r = b.sdo(SdoRequest::Upload {
+            index: 0x607A,
+            sub: 0,
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                index: 0x607A,
+                sub: 0,
+                data: rad_to_counts(3.0).to_le_bytes().to_vec()
+            }
+        );
+        assert_ne!(b.drive.statusword().0 & Statusword::INTERNAL_LIMIT, 0);
+    }
+}
