@@ -154,6 +154,55 @@ pub(crate) struct ChainJoint {
     pub(crate) pre_r: Matrix3<f64>,
     pub(crate) pre_t: Vector3<f64>,
     pub(crate) prismatic: bool,
+    /// When `pre_r` only permutes and flips axes (connectors at multiples
+    /// of 90°, the usual case): column j of `pre_r` is `sign · e_index`.
+    pub(crate) perm: Option<[(usize, f64); 3]>,
+}
+
+impl ChainJoint {
+    pub(crate) fn new(pre_r: Matrix3<f64>, pre_t: Vector3<f64>, prismatic: bool) -> ChainJoint {
+        let mut perm = [(0, 0.0); 3];
+        let mut exact = true;
+        for (j, slot) in perm.iter_mut().enumerate() {
+            let col = pre_r.column(j);
+            let (i, v) = col.iamax_full();
+            let v = col[(i, v)];
+            if (v.abs() - 1.0).abs() > 1e-12 || col.iter().filter(|x| x.abs() > 1e-12).count() != 1
+            {
+                exact = false;
+            }
+            *slot = (i, v.signum());
+        }
+        // Snap the matrix to its exact signed permutation, so both paths agree.
+        let pre_r = if exact {
+            Matrix3::from_fn(|r, c| if perm[c].0 == r { perm[c].1 } else { 0.0 })
+        } else {
+            pre_r
+        };
+        let pre_t = pre_t.map(|x| if x.abs() < 1e-15 { 0.0 } else { x });
+        ChainJoint {
+            pre_r,
+            pre_t,
+            prismatic,
+            perm: exact.then_some(perm),
+        }
+    }
+
+    /// `r ← r·pre_r`.
+    #[inline(always)]
+    pub(crate) fn apply_pre(&self, r: &mut Matrix3<f64>) {
+        match self.perm {
+            Some(perm) => {
+                let old = *r;
+                for (j, (i, sign)) in perm.iter().enumerate() {
+                    for k in 0..3 {
+                        r[(k, j)] = old[(k, *i)] * sign;
+                    }
+                }
+            }
+            None => *r *= self.pre_r,
+        }
+    }
 }
 
 /// The rigid body carried by one joint, in that joint's frame.
@@ -564,11 +613,11 @@ impl Assembly {
                     if flip {
                         align *= rot_x(PI);
                     }
-                    chain.push(ChainJoint {
-                        pre_r: acc_r * align,
-                        pre_t: acc_t,
-                        prismatic: joint.kind == JointKind::Prismatic,
-                    });
+                    chain.push(ChainJoint::new(
+                        acc_r * align,
+                        acc_t,
+                        joint.kind == JointKind::Prismatic,
+                    ));
                     // Whatever sits before the first joint is the base's.
                     if j > 0 {
                         bodies.push(body);
@@ -670,7 +719,7 @@ impl Assembly {
         let mut p = Vector3::zeros();
         for (link, &qi) in self.chain.iter().zip(q) {
             p += r * link.pre_t;
-            r *= link.pre_r;
+            link.apply_pre(&mut r);
             if link.prismatic {
                 p += r.column(2) * qi;
             } else {
@@ -699,7 +748,7 @@ impl Assembly {
         let mut p = Vector3::zeros();
         for (link, &qi) in self.chain.iter().zip(q) {
             p += r * link.pre_t;
-            r *= link.pre_r;
+            link.apply_pre(&mut r);
             if link.prismatic {
                 p += r.column(2) * qi;
             } else {
@@ -737,7 +786,7 @@ impl Assembly {
 /// `r ← r·Rz(q)`, touching only the two columns that change.
 #[inline(always)]
 pub(crate) fn turn_z(r: &mut Matrix3<f64>, q: f64) {
-    let (s, c) = q.sin_cos();
+    let (s, c) = crate::trig::sin_cos(q);
     for k in 0..3 {
         let x = r[(k, 0)];
         let y = r[(k, 1)];

@@ -292,11 +292,7 @@ impl Assembly {
                 .map(|(a, b)| (a - b) * (a - b))
                 .sum::<f64>()
         };
-        solutions.sort_by(|a, b| {
-            (!a.within_limits, dist(a))
-                .partial_cmp(&(!b.within_limits, dist(b)))
-                .unwrap_or(std::cmp::Ordering::Equal)
-        });
+        solutions.sort_by(|a, b| dist(a).total_cmp(&dist(b)));
         let mut unreachable = None;
         if solutions.is_empty() {
             unreachable = Some(Unreachable::OutOfReach {

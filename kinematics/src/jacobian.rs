@@ -48,7 +48,7 @@ impl Assembly {
         let mut p = Vector3::zeros();
         for (i, (link, &qi)) in self.chain.iter().zip(q).enumerate() {
             p += r * link.pre_t;
-            r *= link.pre_r;
+            link.apply_pre(&mut r);
             if link.prismatic {
                 p += r.column(2) * qi;
             } else {

@@ -15,6 +15,7 @@ mod jacobian;
 mod planes;
 mod rpy;
 mod subproblems;
+mod trig;
 mod urdf;
 
 pub use assembly::{

@@ -16,7 +16,7 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::assembly::Assembly;
-use crate::subproblems::{rot, sp1, sp2, sp3, sp4};
+use crate::subproblems::{rot, rotation, sp1, sp2, sp3, sp4};
 
 /// Where two or more lines `(point, unit direction)` meet, if they do.
 pub(crate) fn meet(lines: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>> {
@@ -192,16 +192,16 @@ impl SphericalWrist {
                 let r36 = r03.transpose() * rt;
                 // Attitude matching in plane 2 and the flange roll.
                 let target = r36 * h[5];
-                let pairs = match sp2(&(-h[3]), &target, &h[4], &h[5]) {
-                    Some((pairs, k)) => pairs[..k].to_vec(),
+                let (pairs, count) = match sp2(&(-h[3]), &target, &h[4], &h[5]) {
+                    Some(found) => found,
                     None => {
                         // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
                         let q3 = seed[3];
                         let q4 = sp1(&h[4], &h[5], &rot(&h[3], -q3, &target)).unwrap_or(seed[4]);
-                        vec![(q3, q4)]
+                        ([(q3, q4); 2], 1)
                     }
                 };
-                for (q3, q4) in pairs {
+                for &(q3, q4) in &pairs[..count] {
                     let u = across(&h[5]);
                     let r35 = rotation(&h[3], q3) * rotation(&h[4], q4);
                     let q5 = sp1(&h[5], &u, &(r35.transpose() * r36 * u)).unwrap_or(seed[5]);
@@ -289,8 +289,4 @@ impl Planar {
             }
         }
     }
-}
-
-fn rotation(k: &Vector3<f64>, theta: f64) -> Matrix3<f64> {
-    *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_unchecked(*k), theta).matrix()
 }

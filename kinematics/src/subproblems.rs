@@ -1,15 +1,24 @@
 //! The geometric subproblems the configuration-plane IK reduces to (Paden–Kahan, with least-squares fall-backs).
 
-use nalgebra::{Rotation3, Unit, Vector3};
+use nalgebra::{Matrix3, Vector3};
 
 /// Below this a vector counts as zero and a trigonometric equation as
 /// degenerate (every angle solves it).
 pub(crate) const EPS: f64 = 1e-10;
 
-/// `rot(k, θ)·p`.
+/// `rot(k, θ)·p` for a unit axis `k` (Rodrigues).
 #[inline]
 pub(crate) fn rot(k: &Vector3<f64>, theta: f64, p: &Vector3<f64>) -> Vector3<f64> {
-    Rotation3::from_axis_angle(&Unit::new_unchecked(*k), theta) * p
+    let (s, c) = crate::trig::sin_cos(theta);
+    p * c + k.cross(p) * s + k * (k.dot(p) * (1.0 - c))
+}
+
+/// The rotation matrix `rot(k, θ)` for a unit axis `k` (Rodrigues).
+#[inline]
+pub(crate) fn rotation(k: &Vector3<f64>, theta: f64) -> Matrix3<f64> {
+    let (s, c) = crate::trig::sin_cos(theta);
+    let kx = Matrix3::new(0.0, -k.z, k.y, k.z, 0.0, -k.x, -k.y, k.x, 0.0);
+    Matrix3::identity() * c + kx * s + k * k.transpose() * (1.0 - c)
 }
 
 /// Solutions of `a·cos θ + b·sin θ = c`: two, one (tangent), none exact
