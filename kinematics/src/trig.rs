@@ -5,6 +5,10 @@
 //! it for the angles joints take (it falls back to the standard library
 //! beyond ±10⁶ rad and for non-finite input).
 
+// The constants are fdlibm's, digit for digit, so they can be checked
+// against the source.
+#![allow(clippy::excessive_precision)]
+
 const FRAC_2_PI: f64 = std::f64::consts::FRAC_2_PI;
 /// π/2 split in two (fdlibm's `pio2_1`, `pio2_1t`): k·PIO2_HI is exact for
 /// the small k joint angles give.
