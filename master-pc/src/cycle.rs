@@ -1,0 +1,284 @@
+//! The master cycle task: one Modbus FC23 transaction per period on absolute deadlines, with reconnection.
+//!
+//! Thin async wrapper around [`Controller`]: wait for the deadline, write the
+//! setpoints and read the feedback in one transaction, apply the operator's
+//! commands, update, publish the snapshot and the state changes.
+
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use proto::hmi::{ErrorBody, Event, OperatorState};
+use proto::modbus::{feedback, Feedback, UNIT_ID};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
+use tokio::task::JoinHandle;
+use tokio::time::{sleep_until, timeout, Instant};
+use tokio_modbus::client::{Client, Context, Reader};
+use tokio_modbus::Slave;
+use tokio_util::sync::CancellationToken;
+
+use crate::controller::{ControlOp, Controller, LinkInput, Reply, Snapshot};
+use crate::metrics::Metrics;
+use crate::supervisor::{state_name, Transition};
+
+/// First wait before reconnecting to motion-ctrl; it doubles up to [`MAX_BACKOFF`].
+pub const INITIAL_BACKOFF: Duration = Duration::from_millis(50);
+/// Longest wait between connection attempts.
+pub const MAX_BACKOFF: Duration = Duration::from_secs(1);
+/// Longest a connection attempt may take.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(1);
+/// A cycle further behind than this many periods gives up catching up.
+const MAX_BURST: u32 = 10;
+
+/// A command for the cycle, with the channel its answer goes back on.
+#[derive(Debug)]
+pub struct ControlRequest {
+    /// The command.
+    pub op: ControlOp,
+    /// Where the controller's answer goes.
+    pub reply: oneshot::Sender<Result<Reply, ErrorBody>>,
+}
+
+/// What one transaction brought back.
+enum Outcome {
+    Feedback(Feedback),
+    Exception(u8),
+    Lost(String),
+}
+
+/// The cycle task and everything it owns.
+pub struct CycleTask {
+    /// The update step.
+    pub controller: Controller,
+    /// Cycle period.
+    pub period: Duration,
+    /// motion-ctrl's Modbus address (`host:port`).
+    pub modbus: String,
+    /// Counters.
+    pub metrics: Arc<Metrics>,
+    /// Operator commands from the connections.
+    pub commands: mpsc::Receiver<ControlRequest>,
+    /// The latest snapshot, for telemetry, health and waiting requests.
+    pub snapshot: watch::Sender<Snapshot>,
+    /// State changes, to every connection.
+    pub events: broadcast::Sender<Event>,
+}
+
+async fn connect(addr: String) -> Result<Context, String> {
+    let sa = tokio::net::lookup_host(addr.as_str())
+        .await
+        .map_err(|e| format!("cannot resolve {addr}: {e}"))?
+        .next()
+        .ok_or_else(|| format!("{addr} resolves to no address"))?;
+    match timeout(
+        CONNECT_TIMEOUT,
+        tokio_modbus::client::tcp::connect_slave(sa, Slave(UNIT_ID)),
+    )
+    .await
+    {
+        Ok(Ok(ctx)) => Ok(ctx),
+        Ok(Err(e)) => Err(format!("cannot connect to motion-ctrl at {sa}: {e}")),
+        Err(_) => Err(format!(
+            "connecting to motion-ctrl at {sa} took longer than {CONNECT_TIMEOUT:?}"
+        )),
+    }
+}
+
+/// The event for one transition: kind names the stop or fault where it is one.
+pub fn event_of(t: &Transition) -> Event {
+    let kind = match t.to {
+        OperatorState::EmergencyStop => "emergency_stop",
+        OperatorState::ProtectiveStop => "protective_stop",
+        OperatorState::Fault => "fault",
+        _ => "state",
+    };
+    Event {
+        kind: kind.into(),
+        message: format!("{} → {}: {}", state_name(t.from), state_name(t.to), t.cause),
+        state: Some(t.to),
+    }
+}
+
+impl CycleTask {
+    async fn transact(&self, ctx: &mut Context, tx_timeout: Duration) -> Outcome {
+        let regs = self.controller.setpoints().to_registers();
+        let t0 = Instant::now();
+        let r = timeout(
+            tx_timeout,
+            ctx.read_write_multiple_registers(feedback::MIRROR_BASE, feedback::LEN, 0, &regs),
+        )
+        .await;
+        self.metrics.modbus_latency.observe(t0.elapsed());
+        match r {
+            Ok(Ok(Ok(words))) => match Feedback::from_registers(&words) {
+                Some(fb) => {
+                    self.metrics.modbus_transactions.fetch_add(1, Relaxed);
+                    Outcome::Feedback(fb)
+                }
+                None => {
+                    self.metrics.modbus_transport_errors.fetch_add(1, Relaxed);
+                    Outcome::Lost(format!(
+                        "motion-ctrl answered {} registers instead of {}",
+                        words.len(),
+                        feedback::LEN
+                    ))
+                }
+            },
+            Ok(Ok(Err(code))) => {
+                self.metrics.modbus_exceptions.fetch_add(1, Relaxed);
+                Outcome::Exception(u8::from(code))
+            }
+            Ok(Err(e)) => {
+                self.metrics.modbus_transport_errors.fetch_add(1, Relaxed);
+                Outcome::Lost(format!("the Modbus transaction failed: {e}"))
+            }
+            Err(_) => {
+                self.metrics.modbus_timeouts.fetch_add(1, Relaxed);
+                Outcome::Lost(format!("motion-ctrl did not answer within {tx_timeout:?}"))
+            }
+        }
+    }
+
+    /// Runs cycles until `shutdown`; then writes one last disabling setpoint.
+    pub async fn run(mut self, shutdown: CancellationToken) {
+        let period = self.period;
+        let dt = period.as_secs_f64();
+        let tx_timeout = (period * 10).max(Duration::from_millis(20));
+        let mut link: Option<Context> = None;
+        let mut connecting: Option<JoinHandle<Result<Context, String>>> = None;
+        let mut next_attempt = Instant::now();
+        let mut backoff = INITIAL_BACKOFF;
+        let mut reported_failure = false;
+        let mut next = Instant::now();
+        tracing::info!(
+            period_us = period.as_micros() as u64,
+            modbus = %self.modbus,
+            "master cycle started"
+        );
+        loop {
+            tokio::select! {
+                biased;
+                _ = shutdown.cancelled() => break,
+                _ = sleep_until(next) => {}
+            }
+            let start = Instant::now();
+            if start > next + period {
+                self.metrics.deadline_misses.fetch_add(1, Relaxed);
+            }
+            next += period;
+            if start > next + period * MAX_BURST {
+                tracing::warn!(
+                    behind_ms = (start - next).as_millis() as u64,
+                    "master cycle fell far behind; skipping ahead"
+                );
+                next = start + period;
+            }
+            self.metrics.cycles.fetch_add(1, Relaxed);
+
+            if link.is_none() {
+                if connecting.as_ref().is_some_and(|h| h.is_finished()) {
+                    let h = connecting.take().expect("checked above");
+                    match h.await {
+                        Ok(Ok(ctx)) => {
+                            tracing::info!(modbus = %self.modbus, "connected to motion-ctrl");
+                            self.metrics.modbus_connects.fetch_add(1, Relaxed);
+                            link = Some(ctx);
+                            backoff = INITIAL_BACKOFF;
+                            reported_failure = false;
+                        }
+                        Ok(Err(e)) => {
+                            if !reported_failure {
+                                tracing::warn!(
+                                    "{e}; retrying every {MAX_BACKOFF:?} at most until it answers"
+                                );
+                                reported_failure = true;
+                            } else {
+                                tracing::debug!("{e}");
+                            }
+                            next_attempt = Instant::now() + backoff;
+                            backoff = (backoff * 2).min(MAX_BACKOFF);
+                        }
+                        Err(e) => {
+                            tracing::error!("the Modbus connect task failed: {e}");
+                            next_attempt = Instant::now() + backoff;
+                        }
+                    }
+                } else if connecting.is_none() && Instant::now() >= next_attempt {
+                    connecting = Some(tokio::spawn(connect(self.modbus.clone())));
+                }
+            }
+
+            let outcome = match link.as_mut() {
+                Some(ctx) => Some(self.transact(ctx, tx_timeout).await),
+                None => None,
+            };
+
+            while let Ok(req) = self.commands.try_recv() {
+                let r = self.controller.command(req.op);
+                let _ = req.reply.send(r);
+            }
+
+            match outcome {
+                Some(Outcome::Feedback(fb)) => {
+                    self.controller.update(LinkInput::Feedback(&fb), dt);
+                }
+                Some(Outcome::Exception(code)) => {
+                    tracing::warn!(
+                        code,
+                        "motion-ctrl answered the cycle's FC23 with a Modbus exception"
+                    );
+                    self.controller.update(LinkInput::Exception(code), dt);
+                }
+                Some(Outcome::Lost(why)) => {
+                    tracing::warn!("{why}; reconnecting to motion-ctrl");
+                    link = None;
+                    next_attempt = Instant::now();
+                    self.controller.update(LinkInput::Down, dt);
+                }
+                None => {
+                    self.controller.update(LinkInput::Down, dt);
+                }
+            }
+            self.publish();
+        }
+
+        if let Some(h) = connecting.take() {
+            h.abort();
+        }
+        if let Some(mut ctx) = link.take() {
+            let regs = self.controller.shutdown_setpoints().to_registers();
+            let r = timeout(
+                tx_timeout,
+                ctx.read_write_multiple_registers(feedback::MIRROR_BASE, feedback::LEN, 0, &regs),
+            )
+            .await;
+            if !matches!(r, Ok(Ok(Ok(_)))) {
+                tracing::warn!("could not write the disabling setpoints at shutdown; motion-ctrl's watchdog stops the drives");
+            }
+            let _ = ctx.disconnect().await;
+        }
+        tracing::info!("master cycle stopped");
+    }
+
+    fn publish(&mut self) {
+        for t in self.controller.drain_transitions() {
+            let ev = event_of(&t);
+            if matches!(
+                t.to,
+                OperatorState::Fault | OperatorState::EmergencyStop | OperatorState::ProtectiveStop
+            ) {
+                tracing::warn!(kind = %ev.kind, "{}", ev.message);
+            } else {
+                tracing::info!(kind = %ev.kind, "{}", ev.message);
+            }
+            let _ = self.events.send(ev);
+        }
+        let mut snap = self.controller.snapshot();
+        snap.cycles = self.metrics.cycles.load(Relaxed);
+        snap.misses = self.metrics.deadline_misses.load(Relaxed);
+        snap.time = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        self.snapshot.send_replace(snap);
+    }
+}
