@@ -369,3 +369,55 @@ pub async fn run(
 ) -> Result<(), Error> {
     MotionCtrl::bind(config).await?.serve(shutdown).await
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        config: Config,
+    }
+
+    #[test]
+    fn defaults_follow_the_design() {
+        let c = Cli::try_parse_from(["motion-ctrl"]).unwrap().config;
+        assert_eq!(c.modbus.to_string(), "127.0.0.1:1502");
+        assert_eq!(c.http.to_string(), "127.0.0.1:7201");
+        assert_eq!(c.can, BusSpec::default());
+        assert_eq!(c.assembly, "paper-6dof");
+        assert_eq!((c.cycle_us, c.watchdog_cycles), (2000, 3));
+        let c = Cli::try_parse_from([
+            "motion-ctrl",
+            "--can",
+            "udp://239.255.74.9:47009",
+            "--cycle-us",
+            "1000",
+        ])
+        .unwrap()
+        .config;
+        assert_eq!(c.can.to_string(), "udp://239.255.74.9:47009");
+        assert_eq!(c.cycle_us, 1000);
+        assert!(Cli::try_parse_from(["motion-ctrl", "--can", "tcp://x"]).is_err());
+    }
+
+    #[test]
+    fn the_default_cycle_fits_on_the_bus_and_a_short_one_does_not() {
+        let load = cycle_bits(6, 2000) / 2000.0;
+        assert!(load > 0.5 && load < 0.8, "{load}");
+        assert!(cycle_bits(8, 500) / 500.0 > 1.0);
+    }
+
+    #[tokio::test]
+    async fn bad_configurations_are_refused_with_the_flag_to_change() {
+        let mut c = Config::for_test("udp://239.255.74.37:47137", "paper-6dof");
+        c.cycle_us = 100;
+        let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
+        assert!(e.contains("--cycle-us"), "{e}");
+        let c = Config::for_test("udp://239.255.74.37:47137", "no-such-arm");
+        let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
+        assert!(e.contains("--assembly"), "{e}");
+    }
+}
