@@ -233,3 +233,33 @@ async fn a_port_in_use_is_a_clear_error() {
     assert!(e.contains("motion-ctrl cannot listen on 127.0.0.1:"), "{e}");
     assert!(e.contains("MODARM_MODBUS_LISTEN"), "{e}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stopping_leaves_the_drives_shut_down_and_pre_operational() {
+    let spec = "udp://239.255.74.38:47138";
+    let (drives, mc) = booted(spec).await;
+    let master = TestMaster::start(mc.modbus().await, 6);
+    master.set(0, 0, 0);
+    wait_for(2, "the master's first exchange", || async {
+        master.feedback()
+    })
+    .await;
+    master.set(CommandWord::ENABLE, 0, 0);
+    wait_for(5, "all drives enabled", || async {
+        master
+            .feedback()
+            .filter(|f| f.status.has(StatusWord::ALL_ENABLED))
+    })
+    .await;
+    mc.stop().await;
+    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    let states = drives.states.lock().unwrap().clone();
+    for (j, (nmt, state)) in states.into_iter().enumerate() {
+        assert_eq!(nmt, proto::canopen::NmtState::PreOperational, "joint {j}");
+        assert_eq!(
+            state,
+            Cia402State::ReadyToSwitchOn,
+            "joint {j}: Shutdown engages the brake"
+        );
+    }
+}

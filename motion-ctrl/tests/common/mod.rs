@@ -185,6 +185,8 @@ pub struct TestDrives {
     task: JoinHandle<()>,
     /// Per node: when set, the node sends nothing (a lost drive).
     pub silent: Arc<Vec<AtomicBool>>,
+    /// Per node: NMT and CiA 402 state after the last frame handled.
+    pub states: Arc<std::sync::Mutex<Vec<(NmtState, Cia402State)>>>,
 }
 
 impl Drop for TestDrives {
@@ -205,6 +207,10 @@ impl TestDrives {
             .map(|(i, m)| Node::new(i as u8 + 1, m))
             .collect();
         let quiet = silent.clone();
+        let states = Arc::new(std::sync::Mutex::new(
+            nodes.iter().map(|n| (n.nmt, n.state)).collect::<Vec<_>>(),
+        ));
+        let seen = states.clone();
         let task = tokio::spawn(async move {
             let send = |f: CanFrame| {
                 let bus = bus.clone();
@@ -295,9 +301,14 @@ impl TestDrives {
                     }
                     _ => {}
                 }
+                *seen.lock().unwrap() = nodes.iter().map(|n| (n.nmt, n.state)).collect();
             }
         });
-        TestDrives { task, silent }
+        TestDrives {
+            task,
+            silent,
+            states,
+        }
     }
 }
 
