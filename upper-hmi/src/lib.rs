@@ -40,7 +40,7 @@ pub struct Config {
     #[arg(long, env = "MODARM_MASTER_ADDR", default_value = "127.0.0.1:7100")]
     pub master: String,
     /// The token master-pc expects in `hello`.
-    #[arg(long, env = "MODARM_MASTER_TOKEN")]
+    #[arg(long, env = "MODARM_MASTER_TOKEN", hide_env_values = true)]
     pub token: MasterToken,
     /// drive-sim's control API, for the simulator panel (issue 6); not contacted yet.
     #[arg(

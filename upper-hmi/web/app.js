@@ -10,6 +10,9 @@ let nextId = 1;
 let reconnectDelay = 250;
 let dof = 6;
 let lastJoints = null;
+/** When the last telemetry arrived (ms), to notice a master that went quiet on a live link. */
+let lastTelemetryAt = 0;
+let linkUp = false;
 /** Joint limits in degrees from the assembly, for checking a MoveJ before it is sent. */
 let limits = [];
 /** Requests sent and not yet answered: id → op, so the log can name what was answered. */
@@ -27,6 +30,7 @@ function log(text, kind) {
 }
 
 function setLink(connected, detail) {
+  linkUp = connected;
   const el = $("link");
   el.textContent = detail;
   el.title = detail;
@@ -67,6 +71,8 @@ function setAssembly(assembly) {
 }
 
 function showTelemetry(t) {
+  lastTelemetryAt = Date.now();
+  document.body.classList.remove("stale");
   setState(t.state);
   lastJoints = t.joints.map((j) => j.q);
   t.joints.forEach((j, i) => {
@@ -206,5 +212,12 @@ document.addEventListener("DOMContentLoaded", () => {
       estop();
     }
   });
+  // Telemetry is 50 Hz; a second of silence on a live link means the readouts are not the arm's.
+  setInterval(() => {
+    if (linkUp && lastTelemetryAt && Date.now() - lastTelemetryAt > 1000) {
+      document.body.classList.add("stale");
+      $("telemetry-seq").textContent = `stale: no telemetry for ${((Date.now() - lastTelemetryAt) / 1000).toFixed(0)} s`;
+    }
+  }, 500);
   connect();
 });
