@@ -183,7 +183,6 @@ impl CycleTask {
                             tracing::info!(modbus = %self.modbus, "connected to motion-ctrl");
                             self.metrics.modbus_connects.fetch_add(1, Relaxed);
                             link = Some(ctx);
-                            backoff = INITIAL_BACKOFF;
                             reported_failure = false;
                         }
                         Ok(Err(e)) => {
@@ -220,6 +219,9 @@ impl CycleTask {
 
             match outcome {
                 Some(Outcome::Feedback(fb)) => {
+                    // Backoff resets only once motion-ctrl really answers, so a
+                    // server that accepts but hangs is not hammered every cycle.
+                    backoff = INITIAL_BACKOFF;
                     self.controller.update(LinkInput::Feedback(&fb), dt);
                 }
                 Some(Outcome::Exception(code)) => {
@@ -232,7 +234,8 @@ impl CycleTask {
                 Some(Outcome::Lost(why)) => {
                     tracing::warn!("{why}; reconnecting to motion-ctrl");
                     link = None;
-                    next_attempt = Instant::now();
+                    next_attempt = Instant::now() + backoff;
+                    backoff = (backoff * 2).min(MAX_BACKOFF);
                     self.controller.update(LinkInput::Down, dt);
                 }
                 None => {

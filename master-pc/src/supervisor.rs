@@ -305,6 +305,18 @@ impl Supervisor {
         let settling = self.reset_settle_left > 0;
         self.reset_settle_left = self.reset_settle_left.saturating_sub(1);
 
+        // An emergency stop from another tier: motion-ctrl holds quick stop
+        // and reports it as its fault code.
+        if fb.fault == FaultCode::EmergencyStop as u16
+            && !settling
+            && self.state != OperatorState::EmergencyStop
+        {
+            self.go(
+                OperatorState::EmergencyStop,
+                Cause::MotionCtrlFault(fb.fault),
+            );
+            return;
+        }
         if !self.stopped_hard() && !settling {
             if let Some(cause) = fault_in(fb, dof) {
                 self.go(OperatorState::Fault, cause);
@@ -726,16 +738,37 @@ mod tests {
     }
 
     #[test]
-    fn the_estop_fault_code_is_not_a_new_fault() {
+    fn the_estop_fault_code_clears_after_the_reset() {
         let mut s = enabled();
         s.command(Op::Estop).unwrap();
         s.command(Op::EstopRelease).unwrap();
         s.command(Op::Reset).unwrap();
         let mut f = fb(Cia402State::SwitchOnDisabled);
         f.fault = FaultCode::EmergencyStop as u16;
+        // motion-ctrl still reports the estop while it acts on the reset.
+        for _ in 0..10 {
+            s.feedback(&f, DOF);
+        }
+        assert_eq!(s.state(), OperatorState::Disabled);
+        f.fault = 0;
         for _ in 0..=RESET_SETTLE_CYCLES {
             s.feedback(&f, DOF);
         }
+        assert_eq!(s.state(), OperatorState::Disabled);
+    }
+
+    #[test]
+    fn an_estop_from_another_tier_is_an_emergency_stop() {
+        let mut s = enabled();
+        let mut f = fb(Cia402State::QuickStopActive);
+        f.status.0 |= StatusWord::FAULT | StatusWord::QUICK_STOP;
+        f.fault = FaultCode::EmergencyStop as u16;
+        s.feedback(&f, DOF);
+        assert_eq!(s.state(), OperatorState::EmergencyStop);
+        assert!(!s.estop_latched());
+        assert!(s.command_word().has(CommandWord::QUICK_STOP));
+        // Not latched here: a reset is enough once the other tier released it.
+        s.command(Op::Reset).unwrap();
         assert_eq!(s.state(), OperatorState::Disabled);
     }
 

@@ -36,6 +36,8 @@ struct Field {
     cycle: u16,
     /// Whether the next transactions fail with an exception.
     refuse: bool,
+    /// Whether transactions go unanswered (a hung motion-ctrl).
+    silent: bool,
 }
 
 impl Field {
@@ -109,11 +111,19 @@ impl tokio_modbus::server::Service for FakeMotionCtrl {
     type Request = Request<'static>;
     type Response = Response;
     type Exception = ExceptionCode;
-    type Future = std::future::Ready<Result<Response, ExceptionCode>>;
+    type Future = std::pin::Pin<
+        Box<dyn std::future::Future<Output = Result<Response, ExceptionCode>> + Send>,
+    >;
 
     fn call(&self, req: Request<'static>) -> Self::Future {
         let mut field = self.0.lock().unwrap();
-        std::future::ready(match req {
+        if field.silent {
+            return Box::pin(async {
+                tokio::time::sleep(Duration::from_secs(3600)).await;
+                Err(ExceptionCode::ServerDeviceFailure)
+            });
+        }
+        let r = match req {
             Request::ReadWriteMultipleRegisters(ra, rn, wa, words) => {
                 if field.refuse {
                     Err(ExceptionCode::IllegalDataValue)
@@ -139,7 +149,8 @@ impl tokio_modbus::server::Service for FakeMotionCtrl {
                 }
             }
             _ => Err(ExceptionCode::IllegalFunction),
-        })
+        };
+        Box::pin(std::future::ready(r))
     }
 }
 
@@ -150,6 +161,7 @@ async fn start_fake(pos: [i32; MAX_JOINTS]) -> (SocketAddr, Arc<Mutex<Field>>) {
         commands: Vec::new(),
         cycle: 0,
         refuse: false,
+        silent: false,
     }));
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
@@ -680,4 +692,48 @@ async fn a_port_in_use_is_a_clear_error() {
     cfg.token.clear();
     let e = MasterPc::bind(cfg).await.unwrap_err().to_string();
     assert!(e.contains("MODARM_MASTER_TOKEN"), "{e}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_link_stops_motion_and_reconnects_disabled() {
+    let (modbus, field) = start_fake([0; MAX_JOINTS]).await;
+    let m = Master::start(modbus).await;
+    let (mut c, _) = Client::hello(m.listen, "operator", None).await;
+    c.state("disabled").await;
+    assert_eq!(c.request(1, "enable", json!({})).await["ok"], true);
+    assert_eq!(
+        c.request(2, "move_j", json!({"target":[1.0,0,0,0,0,0],"speed":0.2}))
+            .await["ok"],
+        true
+    );
+    c.state("moving").await;
+    field.lock().unwrap().silent = true;
+    let ev = c
+        .until("link lost", |m| {
+            m["type"] == "event" && m["state"] == "disconnected"
+        })
+        .await;
+    assert!(ev["message"].as_str().unwrap().contains("lost"), "{ev}");
+    let t = c.state("disconnected").await;
+    assert!(t["bus"].is_null());
+    let r = c.request(3, "enable", json!({})).await;
+    assert_eq!(r["error"]["code"], "unavailable", "{r}");
+    let stalled_at = field.lock().unwrap().pos[0];
+    field.lock().unwrap().silent = false;
+    c.state("disabled").await;
+    // Back, but never moving by itself.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let (pos, last) = {
+        let f = field.lock().unwrap();
+        (f.pos[0], *f.commands.last().unwrap())
+    };
+    assert_eq!(pos, stalled_at);
+    assert_eq!(last & CommandWord::ENABLE, 0);
+    let (code, body) = get(format!("http://{}/metrics", m.http)).await;
+    assert_eq!(code, 200);
+    assert!(
+        !body.contains("modarm_master_modbus_timeouts_total 0\n"),
+        "{body}"
+    );
+    m.stop().await;
 }
