@@ -21,6 +21,10 @@ use crate::drive::{Actuation, Sense, BRAKE_DELAY_US};
 pub const MOTOR_ENCODER_COUNTS: f64 = 4096.0;
 /// Velocity below which an engaged brake is taken to hold the joint, rad/s.
 const STICK_SPEED: f64 = 1e-4;
+/// M(q) is recomputed every this many steps: over 2 ms at 2 kHz the arm's
+/// inertia changes far less than its uncertainty, while the bias forces
+/// (gravity, Coriolis) are recomputed every step.
+const MASS_REFRESH_STEPS: u32 = 4;
 /// Width of the smooth Coulomb friction, rad/s.
 const COULOMB_WIDTH: f64 = 0.02;
 
@@ -89,6 +93,10 @@ pub struct Plant {
     payload: Payload,
     /// Noise source, seeded so a run repeats exactly.
     rng: ChaCha8Rng,
+    /// Joint-space mass matrix M(q), refreshed every few steps.
+    mass: [[f64; MAX_JOINTS]; MAX_JOINTS],
+    /// Steps since `mass` was computed; 0 means it must be.
+    mass_age: u32,
 }
 
 impl Plant {
@@ -145,6 +153,8 @@ impl Plant {
             powered: [true; MAX_JOINTS],
             payload,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            mass: [[0.0; MAX_JOINTS]; MAX_JOINTS],
+            mass_age: 0,
         };
         // Start with the sensors reading the gravity load the brakes hold.
         let mut g = [0.0; MAX_JOINTS];
@@ -208,6 +218,30 @@ impl Plant {
     /// Changes the load at the flange.
     pub fn set_payload(&mut self, payload: Payload) {
         self.payload = payload;
+        self.mass_age = 0;
+    }
+
+    /// Computes M(q) column by column (one RNEA each, gravity and velocity off).
+    fn refresh_mass(&mut self) {
+        let n = self.n;
+        let zero = [0.0; MAX_JOINTS];
+        let mut e = [0.0; MAX_JOINTS];
+        let mut col = [0.0; MAX_JOINTS];
+        for j in 0..n {
+            e[j] = 1.0;
+            self.assembly.rnea_into(
+                &self.q[..n],
+                &zero[..n],
+                &e[..n],
+                &self.payload,
+                0.0,
+                &mut col[..n],
+            );
+            e[j] = 0.0;
+            for i in 0..n {
+                self.mass[i][j] = col[i];
+            }
+        }
     }
 
     /// Cuts or restores joint `j`'s power; without it the brake closes.
@@ -280,24 +314,11 @@ impl Plant {
             GRAVITY,
             &mut bias[..n],
         );
-        let mut m = [[0.0; MAX_JOINTS]; MAX_JOINTS];
-        let mut e = [0.0; MAX_JOINTS];
-        let mut col = [0.0; MAX_JOINTS];
-        for j in 0..n {
-            e[j] = 1.0;
-            self.assembly.rnea_into(
-                &self.q[..n],
-                &zero[..n],
-                &e[..n],
-                &self.payload,
-                0.0,
-                &mut col[..n],
-            );
-            e[j] = 0.0;
-            for i in 0..n {
-                m[i][j] = col[i];
-            }
+        if self.mass_age == 0 {
+            self.refresh_mass();
         }
+        self.mass_age = (self.mass_age + 1) % MASS_REFRESH_STEPS;
+        let m = self.mass;
 
         // Generalised forces from the drive train.
         let mut force = [0.0; MAX_JOINTS];

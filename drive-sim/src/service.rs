@@ -241,7 +241,13 @@ pub async fn run_with_listener(
 
     let (stop_tx, stop_rx) = watch::channel(false);
     let transmit = tokio::spawn(transmit(bus.clone(), frames, Arc::clone(&shared)));
-    let receive = tokio::spawn(receive(bus, Arc::clone(&shared), stop_rx.clone()));
+    let (incoming_tx, incoming) = mpsc::unbounded_channel();
+    let receive = tokio::spawn(receive(
+        bus,
+        Arc::clone(&shared),
+        incoming_tx,
+        stop_rx.clone(),
+    ));
     let stop_steps = Arc::new(AtomicBool::new(false));
     let stepper = {
         let shared = Arc::clone(&shared);
@@ -249,7 +255,7 @@ pub async fn run_with_listener(
         let period = Duration::from_micros(config.step_us);
         std::thread::Builder::new()
             .name("drive-sim-plant".into())
-            .spawn(move || step_loop(&shared, period, &stop))
+            .spawn(move || step_loop(&shared, incoming, period, &stop))
             .map_err(|source| Error::Serve { source })?
     };
     let app = crate::api::router(Arc::clone(&shared));
@@ -303,16 +309,26 @@ async fn transmit(bus: Bus, mut frames: mpsc::UnboundedReceiver<CanFrame>, share
     }
 }
 
-/// Feeds every frame from the bus to the simulator until told to stop.
-async fn receive(bus: Bus, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
-    let mut out = Vec::with_capacity(32);
+/// Hands every frame from the bus to the step loop until told to stop.
+///
+/// The step loop, not this task, feeds them to the simulator: the
+/// simulator is then touched by one thread only (HTTP requests aside), a
+/// slow step can never starve the bus, and every frame takes effect at a
+/// step boundary of simulated time.
+async fn receive(
+    bus: Bus,
+    shared: Arc<Shared>,
+    incoming: mpsc::UnboundedSender<CanFrame>,
+    mut stop: watch::Receiver<bool>,
+) {
     loop {
         tokio::select! {
             _ = async { stop.wait_for(|s| *s).await.is_ok() } => return,
             r = bus.recv() => match r {
                 Ok(frame) => {
-                    shared.sim().on_frame(&frame, &mut out);
-                    shared.send(&mut out);
+                    if incoming.send(frame).is_err() {
+                        return;
+                    }
                 }
                 Err(e) => {
                     tracing::warn!(error = %e, "cannot receive from the can bus");
@@ -327,8 +343,13 @@ async fn receive(bus: Bus, shared: Arc<Shared>, mut stop: watch::Receiver<bool>)
 /// Advances the plant one fixed step per period against absolute deadlines
 /// on the monotonic clock, on its own thread: tokio's timer has a
 /// millisecond grain, too coarse for a 0.5 ms step.
-fn step_loop(shared: &Shared, period: Duration, stop: &AtomicBool) {
-    let mut out = Vec::with_capacity(32);
+fn step_loop(
+    shared: &Shared,
+    mut incoming: mpsc::UnboundedReceiver<CanFrame>,
+    period: Duration,
+    stop: &AtomicBool,
+) {
+    let mut out = Vec::with_capacity(64);
     let mut next = Instant::now() + period;
     while !stop.load(Ordering::Acquire) {
         let now = Instant::now();
@@ -346,7 +367,13 @@ fn step_loop(shared: &Shared, period: Duration, stop: &AtomicBool) {
             .counters
             .worst_lateness_us
             .fetch_max(late.as_micros() as u64, Ordering::Relaxed);
-        shared.sim().step(&mut out);
+        {
+            let mut sim = shared.sim();
+            while let Ok(frame) = incoming.try_recv() {
+                sim.on_frame(&frame, &mut out);
+            }
+            sim.step(&mut out);
+        }
         shared.send(&mut out);
         next += period;
         // Far behind (the machine stalled): start afresh rather than run a

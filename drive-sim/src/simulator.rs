@@ -259,3 +259,85 @@ impl Simulator {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::canopen::{
+        counts_to_rad, rad_to_counts, sync_frame, Cob, NmtCommand, NmtState, Rpdo1, Tpdo1,
+    };
+
+    /// Runs a minimal master against the simulator for `cycles` 2 ms bus cycles.
+    fn master_cycles(sim: &mut Simulator, cycles: usize, cw: u16, targets: &[i32]) -> Vec<Tpdo1> {
+        let mut tpdo = vec![Tpdo1::default(); targets.len()];
+        let mut out = Vec::new();
+        for c in 0..cycles {
+            if c % 50 == 0 {
+                sim.on_frame(&NmtState::Operational.heartbeat(127), &mut out);
+            }
+            for (i, t) in targets.iter().enumerate() {
+                let f = Rpdo1 {
+                    controlword: cw,
+                    target_position: *t,
+                }
+                .frame(i as u8 + 1);
+                sim.on_frame(&f, &mut out);
+            }
+            sim.on_frame(&sync_frame(), &mut out);
+            for f in out.drain(..) {
+                if let Cob::Tpdo1(n) = Cob::of(&f) {
+                    tpdo[usize::from(n) - 1] = Tpdo1::decode(&f).unwrap();
+                }
+            }
+            for _ in 0..4 {
+                sim.step(&mut out);
+            }
+        }
+        tpdo
+    }
+
+    #[test]
+    fn enabled_drives_track_a_static_target_to_a_tenth_of_a_milliradian() {
+        let mut sim = Simulator::new(Assembly::builtin("paper-6dof").unwrap(), 1, 500, 20_000);
+        let mut out = Vec::new();
+        sim.boot(&mut out);
+        assert_eq!(out.len(), 6);
+        sim.on_frame(&NmtCommand::Start.frame(0), &mut out);
+        let start: Vec<i32> = sim.plant().q().iter().map(|q| rad_to_counts(*q)).collect();
+        for cw in [0x06, 0x07, 0x0F] {
+            master_cycles(&mut sim, 10, cw, &start);
+        }
+        assert!(sim
+            .drives()
+            .iter()
+            .all(|d| d.state().name() == "operation_enabled"));
+        let goal: Vec<i32> = start
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                c + rad_to_counts(0.05 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 })
+            })
+            .collect();
+        // Move there as a master would: a ramp over 0.5 s, then hold 1.5 s.
+        for k in 1..=250 {
+            let step: Vec<i32> = start
+                .iter()
+                .zip(&goal)
+                .map(|(a, b)| a + ((b - a) as f64 * k as f64 / 250.0) as i32)
+                .collect();
+            master_cycles(&mut sim, 1, 0x0F, &step);
+        }
+        let tpdo = master_cycles(&mut sim, 750, 0x0F, &goal);
+        for i in 0..6 {
+            let err = (sim.plant().q()[i] - counts_to_rad(goal[i])).abs();
+            assert!(err < 1e-4, "joint {} is {err} rad off", i + 1);
+            assert!(
+                (tpdo[i].position_actual - goal[i]).abs() <= 8,
+                "joint {}",
+                i + 1
+            );
+            assert!(!sim.plant().brake_engaged(i));
+        }
+        assert!(sim.drives().iter().all(|d| d.trip().is_none()));
+    }
+}
