@@ -157,6 +157,8 @@ pub(crate) struct ChainJoint {
     /// When `pre_r` only permutes and flips axes (connectors at multiples
     /// of 90°, the usual case): column j of `pre_r` is `sign · e_index`.
     pub(crate) perm: Option<[(usize, f64); 3]>,
+    /// When `pre_t` lies along z (a plain connection length), its length.
+    pub(crate) along_z: Option<f64>,
 }
 
 impl ChainJoint {
@@ -185,6 +187,17 @@ impl ChainJoint {
             pre_t,
             prismatic,
             perm: exact.then_some(perm),
+            along_z: (pre_t.x == 0.0 && pre_t.y == 0.0).then_some(pre_t.z),
+        }
+    }
+
+    /// `p ← p + r·pre_t`.
+    #[inline(always)]
+    pub(crate) fn apply_offset(&self, r: &Matrix3<f64>, p: &mut Vector3<f64>) {
+        match self.along_z {
+            Some(0.0) => {}
+            Some(h) => *p += r.column(2) * h,
+            None => *p += r * self.pre_t,
         }
     }
 
@@ -715,15 +728,21 @@ impl Assembly {
     #[inline]
     pub fn fk_parts(&self, q: &[f64]) -> (Matrix3<f64>, Vector3<f64>) {
         assert_eq!(q.len(), self.chain.len(), "fk needs one value per joint");
+        // The sines and cosines first: independent of each other, so the
+        // processor overlaps them instead of waiting on the chain product.
+        let mut sc = [(0.0, 1.0); MAX_JOINTS];
+        for (slot, &qi) in sc.iter_mut().zip(q) {
+            *slot = crate::trig::sin_cos(qi);
+        }
         let mut r = Matrix3::identity();
         let mut p = Vector3::zeros();
-        for (link, &qi) in self.chain.iter().zip(q) {
-            p += r * link.pre_t;
+        for ((link, &qi), &(s, c)) in self.chain.iter().zip(q).zip(&sc) {
+            link.apply_offset(&r, &mut p);
             link.apply_pre(&mut r);
             if link.prismatic {
                 p += r.column(2) * qi;
             } else {
-                turn_z(&mut r, qi);
+                turn_z_sc(&mut r, s, c);
             }
         }
         p += r * self.tool_t;
@@ -787,6 +806,12 @@ impl Assembly {
 #[inline(always)]
 pub(crate) fn turn_z(r: &mut Matrix3<f64>, q: f64) {
     let (s, c) = crate::trig::sin_cos(q);
+    turn_z_sc(r, s, c);
+}
+
+/// `r ← r·Rz(q)` given `sin q` and `cos q`.
+#[inline(always)]
+pub(crate) fn turn_z_sc(r: &mut Matrix3<f64>, s: f64, c: f64) {
     for k in 0..3 {
         let x = r[(k, 0)];
         let y = r[(k, 1)];

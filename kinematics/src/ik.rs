@@ -174,7 +174,9 @@ fn pose_error(
 
 /// Brings an angle into the joint's range, the copy nearest the seed.
 fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
-    let base = q - TAU * ((q - seed) / TAU).round();
+    // Nearest whole turn without `f64::round` (a libm call on baseline x86-64).
+    let turns = (q - seed) / TAU;
+    let base = q - TAU * ((turns + if turns >= 0.0 { 0.5 } else { -0.5 }) as i64) as f64;
     let mut best = None::<f64>;
     for k in -2..=2 {
         let c = base + TAU * k as f64;
@@ -292,7 +294,10 @@ impl Assembly {
                 .map(|(a, b)| (a - b) * (a - b))
                 .sum::<f64>()
         };
-        solutions.sort_by(|a, b| dist(a).total_cmp(&dist(b)));
+        let mut keyed: Vec<(f64, IkSolution)> =
+            solutions.into_iter().map(|s| (dist(&s), s)).collect();
+        keyed.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut solutions: Vec<IkSolution> = keyed.into_iter().map(|(_, s)| s).collect();
         let mut unreachable = None;
         if solutions.is_empty() {
             unreachable = Some(Unreachable::OutOfReach {

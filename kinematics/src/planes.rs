@@ -60,6 +60,10 @@ pub(crate) struct SphericalWrist {
     r_home: Matrix3<f64>,
     /// Lateral offset of the wrist centre from the arm plane.
     d: f64,
+    /// Sign of joint 3's axis against joint 2's.
+    s12: f64,
+    /// A unit vector across the flange roll axis.
+    u: Vector3<f64>,
 }
 
 /// R·(S S S)·[R]: position, tool pitch and, with the roll joint, roll.
@@ -164,6 +168,8 @@ impl SphericalWrist {
             p6t: p_home - w,
             r_home,
             d: h[1].dot(&(p12 + p23 + p34)),
+            s12: h[2].dot(&h[1]).signum(),
+            u: across(&h[5]),
         })
     }
 
@@ -181,6 +187,7 @@ impl SphericalWrist {
         for &t0 in &q0s.0[..q0s.1] {
             let q0 = -t0;
             let v = rot(&h[0], -q0, &p16) - self.p12;
+            let r0t = rotation(&h[0], -q0) * rt;
             // Position matching in plane 1: the elbow triangle.
             let Some((q2s, k2, _)) = sp3(&h[2], &self.p34, &(-self.p23), v.norm()) else {
                 continue;
@@ -188,8 +195,8 @@ impl SphericalWrist {
             for &q2 in &q2s[..k2] {
                 let reach = self.p23 + rot(&h[2], q2, &self.p34);
                 let q1 = sp1(&h[1], &reach, &v).unwrap_or(seed[1]);
-                let r03 = rotation(&h[0], q0) * rotation(&h[1], q1) * rotation(&h[2], q2);
-                let r36 = r03.transpose() * rt;
+                // Joints 2 and 3 are parallel: one turn of their sum.
+                let r36 = rotation(&h[1], -(q1 + self.s12 * q2)) * r0t;
                 // Attitude matching in plane 2 and the flange roll.
                 let target = r36 * h[5];
                 let (pairs, count) = match sp2(&(-h[3]), &target, &h[4], &h[5]) {
@@ -201,10 +208,10 @@ impl SphericalWrist {
                         ([(q3, q4); 2], 1)
                     }
                 };
+                let w = r36 * self.u;
                 for &(q3, q4) in &pairs[..count] {
-                    let u = across(&h[5]);
-                    let r35 = rotation(&h[3], q3) * rotation(&h[4], q4);
-                    let q5 = sp1(&h[5], &u, &(r35.transpose() * r36 * u)).unwrap_or(seed[5]);
+                    let w = rot(&h[4], -q4, &rot(&h[3], -q3, &w));
+                    let q5 = sp1(&h[5], &self.u, &w).unwrap_or(seed[5]);
                     out.push([q0, q1, q2, q3, q4, q5, 0.0, 0.0]);
                 }
             }

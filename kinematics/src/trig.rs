@@ -35,12 +35,21 @@ pub(crate) fn sin_cos(x: f64) -> (f64, f64) {
     if x.is_nan() || x.abs() >= 1e6 {
         return x.sin_cos();
     }
-    let k = (x * FRAC_2_PI).round();
+    // Round to the nearest quadrant without `f64::round`, which is a libm
+    // call on baseline x86-64.
+    let y = x * FRAC_2_PI;
+    let ki = (y + if y >= 0.0 { 0.5 } else { -0.5 }) as i64;
+    let k = ki as f64;
     let r = (x - k * PIO2_HI) - k * PIO2_LO;
+    // Estrin's scheme: shallow dependency chains instead of Horner's.
     let z = r * r;
-    let s = r + r * z * (S1 + z * (S2 + z * (S3 + z * (S4 + z * (S5 + z * S6)))));
-    let c = 1.0 - 0.5 * z + z * z * (C1 + z * (C2 + z * (C3 + z * (C4 + z * (C5 + z * C6)))));
-    match (k as i64) & 3 {
+    let z2 = z * z;
+    let z4 = z2 * z2;
+    let ps = (S1 + z * S2) + z2 * (S3 + z * S4) + z4 * (S5 + z * S6);
+    let pc = (C1 + z * C2) + z2 * (C3 + z * C4) + z4 * (C5 + z * C6);
+    let s = r + r * z * ps;
+    let c = 1.0 - 0.5 * z + z2 * pc;
+    match ki & 3 {
         0 => (s, c),
         1 => (c, -s),
         2 => (-s, -c),
