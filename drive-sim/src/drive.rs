@@ -357,11 +357,14 @@ impl Drive {
     /// Initialises the drive as at power-on or NMT reset and sends the boot-up.
     pub fn boot(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
         let fresh = Drive::new(self.spec.clone());
-        let (sense, conditions, malformed) = (self.sense, self.conditions, self.malformed);
+        let (sense, conditions, malformed, torque_on) =
+            (self.sense, self.conditions, self.malformed, self.torque_on);
         *self = fresh;
         self.sense = sense;
         self.malformed = malformed;
         self.conditions = conditions;
+        // A reset while the motor holds the joint keeps holding until the brake does.
+        self.torque_on = torque_on;
         self.state = Cia402State::SwitchOnDisabled;
         self.latch_target();
         self.last_heartbeat = now;
