@@ -314,12 +314,6 @@ impl Plant {
             GRAVITY,
             &mut bias[..n],
         );
-        if self.mass_age == 0 {
-            self.refresh_mass();
-        }
-        self.mass_age = (self.mass_age + 1) % MASS_REFRESH_STEPS;
-        let m = self.mass;
-
         // Generalised forces from the drive train.
         let mut force = [0.0; MAX_JOINTS];
         let mut train_torque = [0.0; MAX_JOINTS];
@@ -353,6 +347,19 @@ impl Plant {
                 }
             }
         }
+
+        // An arm held still by every brake needs no mass matrix: each brake
+        // carries its joint's whole load, if it can.
+        let all_held = (0..n).all(|i| locked[i] && force[i].abs() <= self.brakes[i].holding);
+        if all_held {
+            self.mass_age = 0;
+        } else if self.mass_age == 0 {
+            self.refresh_mass();
+        }
+        if !all_held {
+            self.mass_age = (self.mass_age + 1) % MASS_REFRESH_STEPS;
+        }
+        let m = self.mass;
 
         // Solve with the held joints fixed; a brake asked for more than it
         // holds lets its joint slip at the holding torque.
