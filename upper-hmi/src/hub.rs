@@ -112,6 +112,9 @@ pub struct Hub {
     latest_telemetry: Mutex<Option<Utf8Bytes>>,
     /// What `/metrics` reports.
     pub counters: Counters,
+    /// Browsers connected now, watched by the master link: the console asks for
+    /// the operator role only while someone is at it.
+    occupancy: tokio::sync::watch::Sender<usize>,
 }
 
 impl Hub {
@@ -129,7 +132,13 @@ impl Hub {
             assembly: Mutex::new(None),
             latest_telemetry: Mutex::new(None),
             counters: Counters::default(),
+            occupancy: tokio::sync::watch::Sender::new(0),
         }
+    }
+
+    /// A receiver that sees the number of browsers change.
+    pub fn watch_occupancy(&self) -> tokio::sync::watch::Receiver<usize> {
+        self.occupancy.subscribe()
     }
 
     /// Registers a browser; its outbox already holds the welcome and the latest telemetry.
@@ -155,13 +164,16 @@ impl Hub {
             slot.offer_telemetry(t);
         }
         browsers.insert(id, slot.clone());
+        self.occupancy.send_replace(browsers.len());
         Counters::bump(&self.counters.browsers_opened);
         (id, slot)
     }
 
     /// Forgets a browser whose session ended.
     pub fn detach(&self, id: BrowserId) {
-        lock(&self.browsers).remove(&id);
+        let mut browsers = lock(&self.browsers);
+        browsers.remove(&id);
+        self.occupancy.send_replace(browsers.len());
     }
 
     /// Browsers connected now.

@@ -1,5 +1,10 @@
 //! The one upstream NDJSON link to master-pc: hello, request forwarding, routing of responses, reconnects.
 //!
+//! The console asks master-pc for the operator role only while at least one
+//! browser is connected; with nobody at the console it holds an observer's
+//! seat, so that a scripted client or another console can take the operator
+//! role. The role changes by reconnecting with a new `hello`.
+//!
 //! Safety: the link never repeats a request by itself. When the connection
 //! drops, every request in flight is answered `unavailable` (it may or may not
 //! have run) and the operator decides what to send next.
@@ -96,6 +101,8 @@ impl Backoff {
 enum Ended {
     /// The connection failed or closed; reconnect.
     Lost(String),
+    /// The role the console should hold changed; reconnect at once with the other one.
+    Role(Role),
     /// upper-hmi is shutting down.
     Shutdown,
 }
@@ -124,6 +131,8 @@ pub struct MasterLink {
     cancel: CancellationToken,
     /// Whether the link has ever been up (a later connect counts as a reconnect).
     was_up: bool,
+    /// The role the next hello asks for.
+    role: Role,
 }
 
 impl MasterLink {
@@ -141,25 +150,40 @@ impl MasterLink {
             table: RequestTable::new(PER_BROWSER_IN_FLIGHT),
             cancel,
             was_up: false,
+            role: Role::Observer,
+        }
+    }
+
+    /// The role the console should ask for with `browsers` connected.
+    pub fn wanted_role(browsers: usize) -> Role {
+        if browsers > 0 {
+            Role::Operator
+        } else {
+            Role::Observer
         }
     }
 
     /// Connects, serves, and reconnects with backoff until shutdown.
     pub async fn run(mut self) {
         let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
+        // During a reconnect that only changes the role, browsers' requests wait
+        // in the queue for the new connection instead of being refused.
+        let mut switching_role = false;
         loop {
             Counters::bump(&self.hub.counters.link_attempts);
+            self.role = Self::wanted_role(self.hub.browser_count());
             let opened = {
-                let open = open(&self.settings);
+                let open = open(&self.settings, self.role);
                 tokio::pin!(open);
                 loop {
                     tokio::select! {
                         r = &mut open => break Some(r),
-                        Some(f) = self.requests.recv() => self.refuse_while_down(f),
+                        Some(f) = self.requests.recv(), if !switching_role => self.refuse_while_down(f),
                         _ = self.cancel.cancelled() => break None,
                     }
                 }
             };
+            switching_role = false;
             let detail = match opened {
                 None => return,
                 Some(Ok(session)) => {
@@ -168,6 +192,15 @@ impl MasterLink {
                         Ended::Shutdown => {
                             self.fail_in_flight("upper-hmi is shutting down; the request may or may not have run — check the state before retrying");
                             return;
+                        }
+                        Ended::Role(role) => {
+                            // Nothing is lost: a role change waits for the requests in flight.
+                            tracing::info!(
+                                ?role,
+                                "reconnecting to master-pc to change the console's role"
+                            );
+                            switching_role = true;
+                            continue;
                         }
                         Ended::Lost(why) => {
                             Counters::bump(&self.hub.counters.link_losses);
@@ -224,8 +257,17 @@ impl MasterLink {
             role: Some(welcome.role),
             assembly: Some(welcome.assembly),
         });
+        let mut occupancy = self.hub.watch_occupancy();
         loop {
+            // Change role by reconnecting only with nothing in flight, so that no
+            // response can be lost to the reconnect.
+            let wanted = Self::wanted_role(self.hub.browser_count());
+            if wanted != self.role && self.table.is_empty() {
+                let _ = writer.shutdown().await;
+                return Ended::Role(wanted);
+            }
             tokio::select! {
+                Ok(()) = occupancy.changed() => {}
                 line = lines.next() => match line {
                     Some(Ok(line)) => self.on_line(&line),
                     Some(Err(LinesCodecError::MaxLineLengthExceeded)) => {
@@ -401,7 +443,7 @@ impl MasterLink {
 }
 
 /// Connects, says hello and waits for the welcome; `Err` is the link detail to show.
-async fn open(s: &LinkSettings) -> Result<Session, String> {
+async fn open(s: &LinkSettings, role: Role) -> Result<Session, String> {
     let addr = &s.addr;
     let stream = match tokio::time::timeout(CONNECT_TIMEOUT, TcpStream::connect(addr)).await {
         Ok(Ok(stream)) => stream,
@@ -424,7 +466,7 @@ async fn open(s: &LinkSettings) -> Result<Session, String> {
         protocol: hmi::PROTOCOL_VERSION,
         client: format!("upper-hmi {}", env!("CARGO_PKG_VERSION")),
         token: s.token.expose().to_string(),
-        role: Role::Operator,
+        role,
         client_id: Some(s.client_id.clone()),
     }));
     writer

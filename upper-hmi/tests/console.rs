@@ -29,6 +29,7 @@ enum Seen {
     Hello {
         conn: usize,
         client_id: Option<String>,
+        role: Role,
     },
     Request {
         conn: usize,
@@ -141,6 +142,7 @@ async fn fake_connection(
     let _ = seen.send(Seen::Hello {
         conn,
         client_id: hello.client_id.clone(),
+        role: hello.role,
     });
     if hello.token != TOKEN || hello.protocol != hmi::PROTOCOL_VERSION {
         let refusal = ServerMessage::Error(ErrorBody::new(
@@ -424,6 +426,7 @@ async fn a_dropped_link_answers_requests_in_flight_and_reconnects_with_the_same_
     let Seen::Hello {
         conn: 1,
         client_id: Some(first_id),
+        ..
     } = master.next_seen().await
     else {
         panic!("the first thing the master sees is a hello with a client id")
@@ -459,8 +462,9 @@ async fn a_dropped_link_answers_requests_in_flight_and_reconnects_with_the_same_
     // The console reconnects by itself, as the same client.
     b.wait_link_up().await;
     let Seen::Hello {
-        conn: 2,
         client_id: Some(second_id),
+        role: Role::Operator,
+        ..
     } = master.next_seen().await
     else {
         panic!("the master sees a second hello")
@@ -470,11 +474,13 @@ async fn a_dropped_link_answers_requests_in_flight_and_reconnects_with_the_same_
     // Nothing is replayed: the held request is not sent again.
     b.request(10, "stop", json!({})).await;
     let (conn, next) = master.next_request().await;
-    assert_eq!((conn, next.op.as_str()), (2, "stop"));
+    // Connection 1 was the observer's seat before the browser came, 2 the
+    // operator's that dropped, 3 the one after the reconnect.
+    assert_eq!((conn, next.op.as_str()), (3, "stop"));
     assert_eq!(b.next_of("response").await["id"], 10);
     let (_, body) = console.get("/metrics").await;
     assert!(
-        body.contains("modarm_hmi_link_reconnects_total 1"),
+        body.contains("modarm_hmi_link_reconnects_total 2"),
         "{body}"
     );
     console.stop().await;
@@ -643,4 +649,37 @@ async fn a_busy_port_and_an_empty_token_are_clear_errors() {
         .await
         .unwrap_err();
     assert!(e.to_string().contains("MODARM_MASTER_ADDR"), "{e}");
+}
+
+#[tokio::test]
+async fn the_console_holds_the_operator_role_only_while_a_browser_is_connected() {
+    let mut master = FakeMaster::start().await;
+    let console = Console::start(master.addr, TOKEN).await;
+    let hello = |s: Seen| match s {
+        Seen::Hello { role, .. } => role,
+        other => panic!("expected a hello, got {other:?}"),
+    };
+    assert_eq!(
+        hello(master.next_seen().await),
+        Role::Observer,
+        "nobody at the console"
+    );
+    let mut b = console.browser().await;
+    assert_eq!(
+        hello(master.next_seen().await),
+        Role::Operator,
+        "a browser connected"
+    );
+    b.wait_link_up().await;
+    b.request(1, "enable", json!({})).await;
+    let (conn, _) = master.next_request().await;
+    assert_eq!(conn, 2, "the request goes on the operator's connection");
+    assert_eq!(b.next_of("response").await["id"], 1);
+    drop(b);
+    assert_eq!(
+        hello(master.next_seen().await),
+        Role::Observer,
+        "the browser left"
+    );
+    console.stop().await;
 }
