@@ -234,6 +234,8 @@ struct PositionLoop {
     demand: f64,
     /// Velocity of the demand, rad/s, the loop's feed-forward.
     demand_velocity: f64,
+    /// Acceleration of the demand, rad/s², fed forward through the tuned inertia.
+    demand_acceleration: f64,
     /// Integral of the position error, N·m; it carries gravity at rest.
     integral: f64,
     /// Filtered velocity estimate, rad/s.
@@ -656,6 +658,12 @@ impl Drive {
         }
         if next == S::OperationEnabled {
             self.latch_target();
+            // Bumpless brake release: the torque sensor reads what the brake
+            // holds, so the loop starts out carrying that load.
+            self.servo.integral = self
+                .sense
+                .torque
+                .clamp(-self.spec.peak_torque, self.spec.peak_torque);
             self.enabled_at = now;
             // The watchdogs start counting from the enable, not from old frames.
             self.last_sync = Some(now);
@@ -820,9 +828,16 @@ impl Drive {
                     let a = counts_to_rad(self.previous_target);
                     let b = counts_to_rad(self.target);
                     let goal = a + (b - a) * frac;
-                    let wanted = ((goal - self.servo.demand) / dt).clamp(-vmax, vmax);
-                    self.servo.demand_velocity = wanted;
-                    self.servo.demand += wanted * dt;
+                    let before = self.servo.demand_velocity;
+                    self.servo.demand_velocity = limited_velocity(
+                        goal - self.servo.demand,
+                        self.servo.demand_velocity,
+                        vmax,
+                        DEMAND_ACCELERATION_PER_SPEED * vmax,
+                        dt,
+                    );
+                    self.servo.demand += self.servo.demand_velocity * dt;
+                    self.servo.demand_acceleration = (self.servo.demand_velocity - before) / dt;
                 }
                 self.target_reached = (counts_to_rad(self.target) - q).abs() < 1e-3
                     && self.servo.velocity.abs() < 0.01;
@@ -883,10 +898,30 @@ impl Drive {
         let peak = self.spec.peak_torque;
         let e = self.servo.demand - q;
         self.servo.integral = (self.servo.integral + ki * e * dt).clamp(-peak, peak);
-        let u =
-            kp * e + kd * (self.servo.demand_velocity - self.servo.velocity) + self.servo.integral;
+        let u = kp * e
+            + kd * (self.servo.demand_velocity - self.servo.velocity)
+            + j * self.servo.demand_acceleration
+            + self.servo.integral;
+        self.servo.demand_acceleration = 0.0;
         u.clamp(-peak, peak)
     }
+}
+
+/// The demand's acceleration limit, as a multiple of the speed limit per
+/// second: full speed in 50 ms. A master that interpolates well never meets
+/// it; a target that jumps is followed smoothly instead of with a kick.
+pub const DEMAND_ACCELERATION_PER_SPEED: f64 = 20.0;
+
+/// The velocity that brings a demand `remaining` away from its goal there
+/// within the speed limit `vmax` and acceleration limit `amax`, stopping on it
+/// without overshoot, one step of `dt` after moving at `v`.
+fn limited_velocity(remaining: f64, v: f64, vmax: f64, amax: f64, dt: f64) -> f64 {
+    let step = amax * dt;
+    // The fastest speed from which the rest of the way still suffices to stop.
+    let stopping = (2.0 * amax * remaining.abs()).sqrt().max(step);
+    let limit = vmax.min(stopping);
+    let wanted = (remaining / dt).clamp(-limit, limit);
+    v + (wanted - v).clamp(-step, step)
 }
 
 /// Bandwidth of the position loop, Hz (a triple pole there).
@@ -1137,8 +1172,9 @@ mod tests {
                 }
                 .frame(node),
             );
-            self.advance(2_000);
-            self.frame(proto::canopen::sync_frame())
+            let mut out = self.advance(2_000);
+            out.extend(self.frame(proto::canopen::sync_frame()));
+            out
         }
 
         fn advance(&mut self, us: Micros) -> Vec<CanFrame> {
@@ -1236,7 +1272,10 @@ mod tests {
     fn enable_sequence_walks_the_state_machine_and_latches_target() {
         let mut b = Bench::new();
         b.frame(NmtCommand::Start.frame(0));
-        let sw = |f: &[CanFrame]| Tpdo1::decode(&f[0]).unwrap().statusword;
+        let sw = |f: &[CanFrame]| {
+            let tpdo = f.iter().find(|f| f.can_id == 0x182).unwrap();
+            Tpdo1::decode(tpdo).unwrap().statusword
+        };
         assert_eq!(sw(&b.cycle(0x06, 0)), 0x0231);
         assert_eq!(sw(&b.cycle(0x07, 0)), 0x0233);
         let enabled = sw(&b.cycle(0x0F, -50_000));
@@ -1319,18 +1358,23 @@ mod tests {
     fn master_heartbeat_loss_quick_stops() {
         let mut b = Bench::new();
         b.enable();
-        let hb = NmtState::Operational.heartbeat(MASTER_NODE);
+        // One heartbeat, then SYNC and RPDO1 keep coming but the heartbeat does not.
+        b.frame(NmtState::Operational.heartbeat(MASTER_NODE));
         let mut emcys = Vec::new();
-        for i in 0..200 {
-            if i < 50 && i % 50 == 0 {
-                b.frame(hb);
-            }
-            let out = b.cycle(0x0F, 1000);
-            emcys.extend(emcy_codes(&out));
-            emcys.extend(emcy_codes(&b.out));
+        for _ in 0..140 {
+            emcys.extend(emcy_codes(&b.cycle(0x0F, 1000)));
+        }
+        assert_eq!(
+            b.drive.state(),
+            Cia402State::OperationEnabled,
+            "280 ms is within 300 ms"
+        );
+        for _ in 0..20 {
+            emcys.extend(emcy_codes(&b.cycle(0x0F, 1000)));
         }
         assert_eq!(b.drive.state(), Cia402State::QuickStopActive);
         assert_eq!(b.drive.error_code(), emcy_code::HEARTBEAT);
+        assert_eq!(emcys, vec![emcy_code::HEARTBEAT]);
     }
 
     #[test]
@@ -1488,6 +1532,46 @@ mod tests {
         b.frame(proto::canopen::sync_frame());
         assert_eq!(b.drive.malformed(), 1);
         assert_eq!(b.drive.state(), Cia402State::OperationEnabled);
+    }
+
+    #[test]
+    fn a_joint_that_does_not_follow_faults_with_following_error() {
+        let mut b = Bench::new();
+        b.enable();
+        b.sense.brake_engaged = false;
+        // The encoder never moves while the demand runs to a target 1 rad away.
+        let target = 1000 + rad_to_counts(1.0);
+        let mut emcys = Vec::new();
+        for _ in 0..150 {
+            emcys.extend(emcy_codes(&b.cycle(0x0F, target)));
+        }
+        assert_eq!(b.drive.trip(), Some(Trip::FollowingError));
+        assert!(matches!(
+            b.drive.state(),
+            Cia402State::FaultReactionActive | Cia402State::Fault
+        ));
+        assert_eq!(emcys, vec![emcy_code::FOLLOWING_ERROR]);
+        b.sense.brake_engaged = true;
+        b.advance(1_000);
+        assert_eq!(b.drive.state(), Cia402State::Fault);
+        assert!(b.drive.statusword().0 & Statusword::FAULT != 0);
+    }
+
+    #[test]
+    fn tpdo2_goes_out_on_every_tenth_sync() {
+        let mut b = Bench::new();
+        b.frame(NmtCommand::Start.frame(0));
+        let mut tpdo2 = 0;
+        for _ in 0..30 {
+            let out = b.frame(proto::canopen::sync_frame());
+            for f in &out {
+                if let Cob::Tpdo2(2) = Cob::of(f) {
+                    tpdo2 += 1;
+                    assert_eq!(Tpdo2::decode(f).unwrap().error_code, 0);
+                }
+            }
+        }
+        assert_eq!(tpdo2, 3);
     }
 
     #[test]

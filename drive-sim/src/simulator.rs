@@ -340,4 +340,31 @@ mod tests {
         }
         assert!(sim.drives().iter().all(|d| d.trip().is_none()));
     }
+
+    #[test]
+    fn a_jump_in_target_moves_at_the_speed_limit_at_most() {
+        let mut sim = Simulator::new(Assembly::builtin("paper-6dof").unwrap(), 3, 500, 20_000);
+        let mut out = Vec::new();
+        sim.boot(&mut out);
+        sim.on_frame(&NmtCommand::Start.frame(0), &mut out);
+        let start: Vec<i32> = sim.plant().q().iter().map(|q| rad_to_counts(*q)).collect();
+        for cw in [0x06, 0x07, 0x0F] {
+            master_cycles(&mut sim, 10, cw, &start);
+        }
+        let mut goal = start.clone();
+        goal[0] += rad_to_counts(0.5);
+        let vmax = sim.plant().assembly().joints()[0].max_speed;
+        let mut fastest: f64 = 0.0;
+        for _ in 0..400 {
+            master_cycles(&mut sim, 1, 0x0F, &goal);
+            fastest = fastest.max(sim.plant().dq()[0].abs());
+        }
+        assert!(fastest > 0.9 * vmax, "it did move: {fastest}");
+        assert!(
+            fastest < 1.05 * vmax,
+            "{fastest} rad/s against a limit of {vmax}"
+        );
+        assert!((sim.plant().q()[0] - counts_to_rad(goal[0])).abs() < 1e-4);
+        assert!(sim.drives()[0].trip().is_none());
+    }
 }
