@@ -142,6 +142,33 @@ async fn faults_forces_obstacles_and_payload_through_the_api() {
     assert_eq!(s.joints[2].drive_state, "switch_on_disabled");
     assert_eq!(s.joints[2].fault, None);
 
+    // A silent drive stops talking; the others go on.
+    let (status, _) = http(
+        "POST",
+        format!("{base}/api/faults"),
+        Some(r#"{"joint":4,"kind":"silent"}"#),
+    )
+    .await;
+    assert_eq!(status, 200);
+    let mut heard = std::collections::HashSet::new();
+    let until = Instant::now() + Duration::from_millis(350);
+    while let Ok(Ok(f)) = timeout(until.saturating_duration_since(Instant::now()), bus.recv()).await
+    {
+        if let Cob::Heartbeat(n) = Cob::of(&f) {
+            heard.insert(n);
+        }
+    }
+    assert!(heard.contains(&5), "{heard:?}");
+    assert!(!heard.contains(&4), "{heard:?}");
+    assert_eq!(
+        http("DELETE", format!("{base}/api/faults"), None).await.0,
+        200
+    );
+    expect(&bus, Duration::from_secs(1), |f| {
+        (Cob::of(f) == Cob::Heartbeat(4)).then_some(())
+    })
+    .await;
+
     // Payload.
     let (status, _) = http(
         "POST",
