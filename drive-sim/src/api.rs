@@ -19,7 +19,7 @@ use serde::de::DeserializeOwned;
 use crate::service::Shared;
 
 /// The routes, over the shared service state.
-pub fn router(shared: Arc<Shared>) -> Router {
+pub(crate) fn router(shared: Arc<Shared>) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))

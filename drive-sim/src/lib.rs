@@ -9,13 +9,13 @@
 //! frames between the bus and the simulator, paces the fixed step in real
 //! time and serves HTTP.
 
-pub mod api;
+mod api;
 pub mod drive;
 pub mod environment;
 pub mod injection;
 pub mod plant;
 pub mod sdo;
-pub mod service;
+mod service;
 pub mod simulator;
 
 pub use service::{run, run_with_listener, Config, Error};

@@ -113,7 +113,7 @@ pub enum Error {
 
 /// Counters of the service, read by `/metrics`.
 #[derive(Debug, Default)]
-pub struct Counters {
+pub(crate) struct Counters {
     /// Frames put on the bus.
     pub frames_out: AtomicU64,
     /// Frames that could not be sent.
@@ -127,7 +127,7 @@ pub struct Counters {
 }
 
 /// What the tasks and the HTTP handlers share.
-pub struct Shared {
+pub(crate) struct Shared {
     /// The simulator; locked briefly by each frame, step and request.
     sim: Mutex<Simulator>,
     /// Frames to put on the bus, in order.
