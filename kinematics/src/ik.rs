@@ -177,17 +177,19 @@ fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
     // Nearest whole turn without `f64::round` (a libm call on baseline x86-64).
     let turns = (q - seed) / TAU;
     let base = q - TAU * ((turns + if turns >= 0.0 { 0.5 } else { -0.5 }) as i64) as f64;
-    let mut best = None::<f64>;
-    for k in -2..=2 {
-        let c = base + TAU * k as f64;
-        if c >= lo - 1e-12
-            && c <= hi + 1e-12
-            && best.is_none_or(|b| (c - seed).abs() < (b - seed).abs())
-        {
-            best = Some(c);
-        }
+    let inside = |c: f64| c >= lo - 1e-12 && c <= hi + 1e-12;
+    // `base` is the copy nearest the seed; if it is outside, the nearest
+    // inside is one turn either way (or none: then keep it in (−π, π]).
+    if inside(base) {
+        return base;
     }
-    best.unwrap_or_else(|| (q + PI).rem_euclid(TAU) - PI)
+    let (down, up) = (base - TAU, base + TAU);
+    match (inside(down), inside(up)) {
+        (true, true) if (up - seed).abs() < (seed - down).abs() => up,
+        (true, _) => down,
+        (_, true) => up,
+        _ => (q + PI).rem_euclid(TAU) - PI,
+    }
 }
 
 /// SplitMix64: a tiny deterministic generator for restarts.
@@ -246,6 +248,11 @@ impl Assembly {
         let task = planes.task();
         let mut solutions: Vec<IkSolution> = Vec::with_capacity(candidates.len());
         let mut closest = f64::INFINITY;
+        // Candidates come grouped by arm configuration, so checking them by
+        // FK can reuse the frames of the joints they share.
+        let mut prev = [0.0; MAX_JOINTS];
+        let mut frames = [(Matrix3::zeros(), Vector3::zeros()); MAX_JOINTS];
+        let mut valid = 0;
         for c in &candidates {
             let mut q: Vec<f64> = (0..n)
                 .map(|i| {
@@ -256,7 +263,7 @@ impl Assembly {
             if q.iter().any(|v| !v.is_finite()) {
                 continue;
             }
-            let (r, p) = self.fk_parts(&q);
+            let (r, p) = self.fk_resume(&q, &mut prev, &mut frames, &mut valid);
             let (pe, re) = pose_error(&r, &p, &tr, &tp);
             closest = closest.min(pe);
             // Verified by FK: the position always, the orientation where

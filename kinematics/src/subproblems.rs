@@ -29,7 +29,7 @@ fn trig(a: f64, b: f64, c: f64) -> Option<([f64; 2], usize, bool)> {
     if r < EPS {
         return None;
     }
-    let phi = b.atan2(a);
+    let phi = crate::trig::atan2(b, a);
     let x = c / r;
     if x.abs() > 1.0 {
         return Some((
@@ -54,7 +54,7 @@ pub(crate) fn sp1(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Opt
     if a.norm() < EPS || b.norm() < EPS {
         return None;
     }
-    Some(k.dot(&a.cross(&b)).atan2(a.dot(&b)))
+    Some(crate::trig::atan2(k.dot(&a.cross(&b)), a.dot(&b)))
 }
 
 /// Subproblem 3: θ with `‖rot(k, θ)·p1 − p2‖ = d`. Returns the angles, how

@@ -57,6 +57,84 @@ pub(crate) fn sin_cos(x: f64) -> (f64, f64) {
     }
 }
 
+const ATAN_HI: [f64; 4] = [
+    4.636_476_090_008_060_935_15e-01,
+    7.853_981_633_974_482_789_99e-01,
+    9.827_937_232_473_290_540_82e-01,
+    1.570_796_326_794_896_558_00e+00,
+];
+const ATAN_LO: [f64; 4] = [
+    2.269_877_745_296_168_709_24e-17,
+    3.061_616_997_868_383_017_93e-17,
+    1.390_331_103_123_099_845_16e-17,
+    6.123_233_995_736_766_035_87e-17,
+];
+const AT: [f64; 11] = [
+    3.333_333_333_333_293_180_27e-01,
+    -1.999_999_999_987_648_324_76e-01,
+    1.428_571_427_250_346_637_11e-01,
+    -1.111_111_040_546_235_578_80e-01,
+    9.090_887_133_436_506_561_96e-02,
+    -7.691_876_205_044_829_994_95e-02,
+    6.661_073_137_387_531_206_69e-02,
+    -5.833_570_133_790_573_486_45e-02,
+    4.976_877_994_615_932_360_17e-02,
+    -3.653_157_274_421_691_552_70e-02,
+    1.628_582_011_536_578_236_23e-02,
+];
+const PI_LO: f64 = 1.224_646_799_147_353_207_2e-16;
+
+/// `atan x` for `x ≥ 0` (fdlibm's `atan`).
+#[inline(always)]
+fn atan_pos(x: f64) -> f64 {
+    let (id, x) = if x < 0.4375 {
+        (usize::MAX, x)
+    } else if x < 0.6875 {
+        (0, (2.0 * x - 1.0) / (2.0 + x))
+    } else if x < 1.1875 {
+        (1, (x - 1.0) / (x + 1.0))
+    } else if x < 2.4375 {
+        (2, (x - 1.5) / (1.0 + 1.5 * x))
+    } else {
+        (3, -1.0 / x)
+    };
+    let z = x * x;
+    let w = z * z;
+    let s1 = z * (AT[0] + w * (AT[2] + w * (AT[4] + w * (AT[6] + w * (AT[8] + w * AT[10])))));
+    let s2 = w * (AT[1] + w * (AT[3] + w * (AT[5] + w * (AT[7] + w * AT[9]))));
+    if id == usize::MAX {
+        x - x * (s1 + s2)
+    } else {
+        ATAN_HI[id] - ((x * (s1 + s2) - ATAN_LO[id]) - x)
+    }
+}
+
+/// `atan2(y, x)`, within an ulp or two of the standard library's (which is
+/// a libm call); falls back to it for non-finite input and extreme ratios.
+#[inline]
+pub(crate) fn atan2(y: f64, x: f64) -> f64 {
+    let (ax, ay) = (x.abs(), y.abs());
+    if !(ax.is_finite() && ay.is_finite())
+        || ax == 0.0
+        || ay == 0.0
+        || ay > ax * 1e15
+        || ax > ay * 1e15
+    {
+        return y.atan2(x);
+    }
+    let a = atan_pos(ay / ax);
+    let a = if x > 0.0 {
+        a
+    } else {
+        std::f64::consts::PI - (a - PI_LO)
+    };
+    if y < 0.0 {
+        -a
+    } else {
+        a
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -71,5 +149,29 @@ mod tests {
         assert!(worst < 1e-15, "{worst}");
         let (s, c) = super::sin_cos(1e7);
         assert_eq!((s, c), 1e7f64.sin_cos());
+    }
+
+    #[test]
+    fn atan2_agrees_with_the_standard_library() {
+        let mut worst: f64 = 0.0;
+        for i in 0..200_000 {
+            let t = i as f64 * 3.1e-5 - 3.2;
+            for r in [1e-9, 0.3, 1.0, 7.0, 1e6] {
+                let (y, x) = (r * t.sin(), r * t.cos());
+                worst = worst.max((super::atan2(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(worst < 1e-15, "{worst}");
+        for (y, x) in [
+            (0.0, -1.0),
+            (-0.0, -1.0),
+            (1.0, 0.0),
+            (0.0, 0.0),
+            (1e-300, 1.0),
+            (f64::NAN, 1.0),
+        ] {
+            let (a, b) = (super::atan2(y, x), f64::atan2(y, x));
+            assert!(a == b || (a.is_nan() && b.is_nan()));
+        }
     }
 }
