@@ -18,8 +18,12 @@ use proto::modbus::{
 
 use crate::bus_load::BusLoad;
 
-/// Cycles without a TPDO1 after which a drive counts as lost.
-pub const SILENT_CYCLES: u32 = 5;
+/// Cycles without a TPDO1 after which a drive counts as lost, by default.
+///
+/// 50 ms at 2 ms: on a real-time kernel 3–5 cycles would do, but these services
+/// run on a shared, non-real-time host where a process can be descheduled for
+/// tens of ms; the heartbeat (300 ms) is the backstop either way.
+pub const SILENT_CYCLES: u32 = 25;
 /// Heartbeat age after which a drive counts as lost, ms.
 pub const HEARTBEAT_TIMEOUT_MS: u32 = 300;
 /// A TPDO2 older than this many cycles is not used for velocity; positions are differenced instead.
@@ -140,6 +144,8 @@ pub struct Cycle {
     period_us: u32,
     /// Cycles the master's sequence may stay unchanged while a drive is enabled.
     watchdog_cycles: u32,
+    /// Cycles without a TPDO1 after which a drive counts as lost.
+    silent_cycles: u32,
     /// Command word of the previous cycle, for edges. Starts with enable set so
     /// that an enable bit already high when motion-ctrl starts is not an edge.
     prev_command: CommandWord,
@@ -175,6 +181,7 @@ impl Cycle {
             dof: dof.min(MAX_JOINTS),
             period_us: period_us.max(1),
             watchdog_cycles: watchdog_cycles.max(1),
+            silent_cycles: SILENT_CYCLES,
             prev_command: CommandWord(CommandWord::ENABLE),
             last_sequence: 0,
             frozen: 0,
@@ -188,6 +195,12 @@ impl Cycle {
             nodes: [NodeState::default(); MAX_JOINTS],
             load: BusLoad::new(period_us),
         }
+    }
+
+    /// The same cycle, counting a drive as lost after `cycles` cycles without a TPDO1.
+    pub fn with_drive_lost_cycles(mut self, cycles: u32) -> Self {
+        self.silent_cycles = cycles.max(1);
+        self
     }
 
     /// The latched fault.
@@ -349,7 +362,7 @@ impl Cycle {
             let hb_old = inp
                 .heartbeat_age_ms
                 .is_some_and(|a| a > HEARTBEAT_TIMEOUT_MS);
-            n.lost = n.silent >= SILENT_CYCLES || hb_old;
+            n.lost = n.silent >= self.silent_cycles || hb_old;
             let state = n.tpdo1.map(|t| Statusword(t.statusword).state());
             let prev = n.prev_state;
             n.prev_state = state;

@@ -83,6 +83,13 @@ pub struct Config {
         default_value_t = 3
     )]
     pub watchdog_cycles: u32,
+    /// Bus cycles without a drive's TPDO1 after which the drive counts as lost.
+    #[arg(
+        long = "drive-lost-cycles",
+        env = "MODARM_DRIVE_LOST_CYCLES",
+        default_value_t = cycle::SILENT_CYCLES
+    )]
+    pub drive_lost_cycles: u32,
     /// How long the boot waits for every drive's boot-up before resetting the bus again, ms.
     #[arg(
         long = "boot-timeout-ms",
@@ -102,6 +109,7 @@ impl Config {
             assembly: assembly.to_string(),
             cycle_us: 2000,
             watchdog_cycles: 3,
+            drive_lost_cycles: cycle::SILENT_CYCLES,
             boot_timeout_ms: 1000,
         }
     }
@@ -307,7 +315,8 @@ impl MotionCtrl {
             image.clone(),
             stop_tx.subscribe(),
         ));
-        let cycle = cycle::Cycle::new(dof, config.cycle_us, config.watchdog_cycles);
+        let cycle = cycle::Cycle::new(dof, config.cycle_us, config.watchdog_cycles)
+            .with_drive_lost_cycles(config.drive_lost_cycles);
         tasks.spawn(sync_producer::run(
             bus.clone(),
             image.clone(),

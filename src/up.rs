@@ -1,0 +1,369 @@
+//! `modarm up`: the four services as separate processes on loopback, started in order and stopped together.
+
+use std::io::Read;
+use std::net::TcpListener;
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+
+/// Set in each child's environment: the child stops when its standard input closes.
+pub const SUPERVISED_ENV: &str = "MODARM_SUPERVISED";
+
+/// Arguments of `modarm up`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct UpArgs {
+    /// Address every service binds to.
+    #[arg(long, env = "MODARM_HOST", default_value = "127.0.0.1")]
+    pub host: String,
+    /// Port of the web console (upper-hmi).
+    #[arg(long, env = "MODARM_HMI_PORT", default_value_t = proto::ports::UPPER_HMI)]
+    pub hmi_port: u16,
+    /// Port of master-pc's NDJSON link.
+    #[arg(long, env = "MODARM_MASTER_PORT", default_value_t = proto::ports::MASTER_PC)]
+    pub master_port: u16,
+    /// Port of master-pc's health and metrics.
+    #[arg(long, env = "MODARM_MASTER_HTTP_PORT", default_value_t = proto::ports::MASTER_PC_HTTP)]
+    pub master_http_port: u16,
+    /// Port of motion-ctrl's Modbus TCP server.
+    #[arg(long, env = "MODARM_MODBUS_PORT", default_value_t = proto::ports::MOTION_CTRL_MODBUS)]
+    pub modbus_port: u16,
+    /// Port of motion-ctrl's health and metrics.
+    #[arg(long, env = "MODARM_MOTION_HTTP_PORT", default_value_t = proto::ports::MOTION_CTRL_HTTP)]
+    pub motion_http_port: u16,
+    /// Port of drive-sim's control API, health and metrics.
+    #[arg(long, env = "MODARM_SIM_PORT", default_value_t = proto::ports::DRIVE_SIM_HTTP)]
+    pub sim_port: u16,
+    /// Pick free ports for every service instead (for tests and benchmarks).
+    #[arg(long)]
+    pub free_ports: bool,
+    /// The CAN bus (virtual multicast bus by default).
+    #[arg(long, env = "MODARM_CAN", default_value = "udp://239.255.74.1:47000")]
+    pub can: String,
+    /// The assembly: a built-in name or a path to an assembly file.
+    #[arg(long, env = "MODARM_ASSEMBLY", default_value = "paper-6dof")]
+    pub assembly: String,
+    /// Seconds to wait for each service to become healthy.
+    #[arg(long, default_value_t = 60.0)]
+    pub start_timeout: f64,
+    /// Print one JSON line with every address and process id once all are healthy.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One service to start: its name, subcommand arguments and health URL.
+struct Service {
+    name: &'static str,
+    args: Vec<String>,
+    health: String,
+    /// Which port it owns and the flag that changes it, for the "port in use" error.
+    ports: Vec<(u16, &'static str, &'static str)>,
+}
+
+/// A started service.
+struct Running {
+    name: &'static str,
+    child: Child,
+    /// Held open for the child's lifetime; closing it tells the child to stop.
+    stdin: Option<ChildStdin>,
+}
+
+fn free_port(host: &str) -> anyhow::Result<u16> {
+    Ok(TcpListener::bind((host, 0))
+        .with_context(|| format!("cannot bind {host}:0 to find a free port"))?
+        .local_addr()?
+        .port())
+}
+
+fn random_hex(bytes: usize) -> anyhow::Result<String> {
+    let mut buf = vec![0u8; bytes];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut buf))
+        .context("cannot read /dev/urandom to generate a secret")?;
+    Ok(buf.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+fn plan(a: &UpArgs) -> Vec<Service> {
+    let h = &a.host;
+    vec![
+        Service {
+            name: "drive-sim",
+            args: vec![
+                "drive-sim".into(),
+                "--can".into(),
+                a.can.clone(),
+                "--http".into(),
+                format!("{h}:{}", a.sim_port),
+                "--assembly".into(),
+                a.assembly.clone(),
+            ],
+            health: format!("http://{h}:{}/healthz", a.sim_port),
+            ports: vec![(
+                a.sim_port,
+                "drive-sim control API",
+                "--sim-port or MODARM_SIM_PORT",
+            )],
+        },
+        Service {
+            name: "motion-ctrl",
+            args: vec![
+                "motion-ctrl".into(),
+                "--can".into(),
+                a.can.clone(),
+                "--modbus".into(),
+                format!("{h}:{}", a.modbus_port),
+                "--http".into(),
+                format!("{h}:{}", a.motion_http_port),
+                "--assembly".into(),
+                a.assembly.clone(),
+            ],
+            health: format!("http://{h}:{}/healthz", a.motion_http_port),
+            ports: vec![
+                (
+                    a.modbus_port,
+                    "motion-ctrl Modbus TCP",
+                    "--modbus-port or MODARM_MODBUS_PORT",
+                ),
+                (
+                    a.motion_http_port,
+                    "motion-ctrl health",
+                    "--motion-http-port or MODARM_MOTION_HTTP_PORT",
+                ),
+            ],
+        },
+        Service {
+            name: "master-pc",
+            args: vec![
+                "master-pc".into(),
+                "--listen".into(),
+                format!("{h}:{}", a.master_port),
+                "--http".into(),
+                format!("{h}:{}", a.master_http_port),
+                "--modbus".into(),
+                format!("{h}:{}", a.modbus_port),
+                "--assembly".into(),
+                a.assembly.clone(),
+            ],
+            health: format!("http://{h}:{}/healthz", a.master_http_port),
+            ports: vec![
+                (
+                    a.master_port,
+                    "master-pc NDJSON link",
+                    "--master-port or MODARM_MASTER_PORT",
+                ),
+                (
+                    a.master_http_port,
+                    "master-pc health",
+                    "--master-http-port or MODARM_MASTER_HTTP_PORT",
+                ),
+            ],
+        },
+        Service {
+            name: "upper-hmi",
+            args: vec![
+                "upper-hmi".into(),
+                "--listen".into(),
+                format!("{h}:{}", a.hmi_port),
+                "--master".into(),
+                format!("{h}:{}", a.master_port),
+                "--drive-sim".into(),
+                format!("http://{h}:{}", a.sim_port),
+            ],
+            health: format!("http://{h}:{}/healthz", a.hmi_port),
+            ports: vec![(
+                a.hmi_port,
+                "upper-hmi web console",
+                "--hmi-port or MODARM_HMI_PORT",
+            )],
+        },
+    ]
+}
+
+/// Starts the system, waits for a signal, stops it.
+pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
+    if args.free_ports {
+        args.hmi_port = free_port(&args.host)?;
+        args.master_port = free_port(&args.host)?;
+        args.master_http_port = free_port(&args.host)?;
+        args.modbus_port = free_port(&args.host)?;
+        args.motion_http_port = free_port(&args.host)?;
+        args.sim_port = free_port(&args.host)?;
+    }
+    let services = plan(&args);
+    // Refuse to start anything if a port is taken: a half-started system is worse than none.
+    for s in &services {
+        for (port, what, flag) in &s.ports {
+            if let Err(e) = TcpListener::bind((args.host.as_str(), *port)) {
+                bail!(
+                    "port {port} on {} for the {what} ({}) is not available: {e}; choose another with {flag}",
+                    args.host,
+                    s.name
+                );
+            }
+        }
+    }
+
+    let mut printed_secrets = Vec::new();
+    let token = match std::env::var("MODARM_MASTER_TOKEN") {
+        Ok(t) if !t.is_empty() => t,
+        _ => {
+            let t = random_hex(16)?;
+            printed_secrets.push(format!("MODARM_MASTER_TOKEN={t}"));
+            t
+        }
+    };
+    let admin = match std::env::var("MODARM_ADMIN_PASSWORD") {
+        Ok(p) if !p.is_empty() => p,
+        _ => {
+            let p = random_hex(8)?;
+            printed_secrets.push(format!("MODARM_ADMIN_PASSWORD={p}"));
+            p
+        }
+    };
+
+    let exe = std::env::current_exe().context("cannot find the modarm executable")?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let mut running: Vec<Running> = Vec::new();
+    let started = (|| -> anyhow::Result<()> {
+        for s in &services {
+            let child = Command::new(&exe)
+                .args(&s.args)
+                .env(SUPERVISED_ENV, "1")
+                .env("MODARM_MASTER_TOKEN", &token)
+                .env("MODARM_ADMIN_PASSWORD", &admin)
+                .stdin(Stdio::piped())
+                .spawn()
+                .with_context(|| format!("cannot start {}", s.name))?;
+            let mut r = Running {
+                name: s.name,
+                stdin: None,
+                child,
+            };
+            r.stdin = r.child.stdin.take();
+            running.push(r);
+            wait_healthy(
+                s,
+                running.last_mut().expect("just pushed"),
+                args.start_timeout,
+            )?;
+            tracing::info!(service = s.name, "healthy");
+        }
+        Ok(())
+    })();
+    if let Err(e) = started {
+        stop_all(&mut running);
+        return Err(e);
+    }
+
+    let url = format!("http://{}:{}/", args.host, args.hmi_port);
+    if args.json {
+        let pids: Vec<_> = running
+            .iter()
+            .map(|r| serde_json::json!({"service": r.name, "pid": r.child.id()}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({
+                "ready": true,
+                "console": url,
+                "master": format!("{}:{}", args.host, args.master_port),
+                "master_http": format!("http://{}:{}", args.host, args.master_http_port),
+                "modbus": format!("{}:{}", args.host, args.modbus_port),
+                "motion_http": format!("http://{}:{}", args.host, args.motion_http_port),
+                "drive_sim": format!("http://{}:{}", args.host, args.sim_port),
+                "can": args.can,
+                "processes": pids,
+            })
+        );
+    } else {
+        println!("modarm is up: {} with {}", args.assembly, args.can);
+        println!("  console      {url}");
+        println!("  master-pc    {}:{}", args.host, args.master_port);
+        println!("  motion-ctrl  Modbus {}:{}", args.host, args.modbus_port);
+        println!(
+            "  drive-sim    http://{}:{}/api/state",
+            args.host, args.sim_port
+        );
+        for s in &printed_secrets {
+            println!("  generated    {s}");
+        }
+        println!("Ctrl-C stops all four services.");
+    }
+
+    let outcome = runtime.block_on(watch(&mut running));
+    stop_all(&mut running);
+    outcome
+}
+
+fn wait_healthy(s: &Service, r: &mut Running, timeout_s: f64) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
+    loop {
+        if let Some(status) = r.child.try_wait()? {
+            bail!(
+                "{} exited during start-up ({status}); see its log above",
+                s.name
+            );
+        }
+        let last = match crate::health::probe(&s.health, Duration::from_secs(1)) {
+            Ok(_) => return Ok(()),
+            Err(e) => format!("{e:#}"),
+        };
+        if Instant::now() > deadline {
+            bail!(
+                "{} did not become healthy within {timeout_s} s (last: {last})",
+                s.name
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Waits for Ctrl-C or SIGTERM; reports any service that exits meanwhile.
+async fn watch(running: &mut [Running]) -> anyhow::Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate())?;
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    let mut exited = vec![false; running.len()];
+    loop {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => return Ok(()),
+            _ = term.recv() => return Ok(()),
+            _ = tick.tick() => {
+                for (i, r) in running.iter_mut().enumerate() {
+                    if !exited[i] {
+                        if let Some(status) = r.child.try_wait()? {
+                            exited[i] = true;
+                            // The others keep running: their watchdogs stop the arm, and
+                            // an operator decides what happens next.
+                            tracing::error!(service = r.name, %status, "service exited; the arm is stopped by the watchdogs of the others");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Stops every service, last started first: closes its stdin, then kills it after 5 s.
+fn stop_all(running: &mut Vec<Running>) {
+    while let Some(mut r) = running.pop() {
+        drop(r.stdin.take());
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            match r.child.try_wait() {
+                Ok(Some(_)) => break,
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(20))
+                }
+                _ => {
+                    tracing::warn!(service = r.name, "did not stop within 5 s; killing it");
+                    let _ = r.child.kill();
+                    let _ = r.child.wait();
+                    break;
+                }
+            }
+        }
+    }
+}

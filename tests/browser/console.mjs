@@ -1,0 +1,52 @@
+// Drives the console in real Chromium: enable, MoveJ in degrees, and watch the readouts arrive.
+// Usage: node console.mjs CONSOLE_URL SCREENSHOT_PATH
+import { chromium } from 'playwright-core';
+import { mkdtempSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { join } from 'node:path';
+
+const [url, shot] = process.argv.slice(2);
+if (!url) {
+  console.error('usage: node console.mjs CONSOLE_URL [SCREENSHOT_PATH]');
+  process.exit(2);
+}
+const target = [20, -60, 45, 10, 30, -15];
+
+const browser = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'modarm-chromium-')), {
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  headless: true,
+  viewport: { width: 1280, height: 800 },
+  args: ['--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+    '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+});
+const fail = async (msg) => {
+  console.error(`console test failed: ${msg}`);
+  if (shot) await page.screenshot({ path: shot }).catch(() => {});
+  await browser.close();
+  process.exit(1);
+};
+const page = browser.pages()[0] ?? await browser.newPage();
+page.on('pageerror', (e) => console.error(`page error: ${e.message}`));
+try {
+  await page.goto(url);
+  await page.waitForFunction(() => document.querySelector('#state')?.textContent.trim().toLowerCase() === 'disabled', null, { timeout: 20000 });
+  await page.click('#btn-enable');
+  await page.waitForFunction(() => document.querySelector('#state')?.textContent.trim().toLowerCase() === 'enabled', null, { timeout: 15000 });
+  for (let j = 0; j < target.length; j++) {
+    await page.fill(`#movej-${j}`, String(target[j]));
+  }
+  await page.fill('#movej-speed', '0.5');
+  await page.click('#btn-movej');
+  await page.waitForFunction((t) => t.every((deg, j) => {
+    const text = document.querySelector(`#joint-${j}`)?.textContent ?? '';
+    const v = parseFloat(text.replace(/[^0-9.eE+\-]/g, ''));
+    return Math.abs(v - deg) < 0.02;
+  }), target, { timeout: 30000 });
+  const shown = await Promise.all(target.map((_, j) => page.textContent(`#joint-${j}`)));
+  const tcp = await Promise.all(['x', 'y', 'z'].map((k) => page.textContent(`#tcp-${k}`)));
+  console.log(`joints shown: ${shown.join(' | ')}; tcp mm: ${tcp.join(' | ')}`);
+  if (shot) await page.screenshot({ path: shot });
+} catch (e) {
+  await fail(e.message);
+}
+await browser.close();

@@ -1,0 +1,290 @@
+//! Shared pieces of the end-to-end tests: start `modarm up`, speak the NDJSON link, read Modbus with mbpoll.
+
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader, Write};
+use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+
+/// The token every end-to-end test uses.
+pub const TOKEN: &str = "e2e-token-1f2e";
+
+/// One system at a time per test binary: four 500 Hz services per system on a
+/// two-core machine are load enough, and the tests measure the system, not the machine.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// A running `modarm up` and the addresses it printed.
+pub struct System {
+    /// Held while this system runs.
+    _turn: std::sync::MutexGuard<'static, ()>,
+    /// The `modarm up` process.
+    pub up: Child,
+    /// Its ready line.
+    pub ready: Value,
+}
+
+impl System {
+    /// Starts `modarm up` on free ports and a private CAN bus, and waits until it is ready.
+    pub fn start(tag: u8) -> System {
+        let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+        let pid = std::process::id();
+        let group = format!("239.255.{}.{}", 75 + (pid % 100) as u8 % 50, tag);
+        let port = 40000 + (pid % 5000) as u16 + u16::from(tag) * 7;
+        let log = std::fs::File::create(format!("{}/up-{tag}.log", env!("CARGO_TARGET_TMPDIR")))
+            .expect("log file");
+        let mut up = Command::new(env!("CARGO_BIN_EXE_modarm"))
+            .args([
+                "up",
+                "--free-ports",
+                "--json",
+                "--can",
+                &format!("udp://{group}:{port}"),
+            ])
+            .env("MODARM_MASTER_TOKEN", TOKEN)
+            .env("MODARM_ADMIN_PASSWORD", "e2e-admin")
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .expect("modarm up starts");
+        let stdout = up.stdout.take().expect("piped");
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Ok(v) = serde_json::from_str::<Value>(&line) {
+                    if v["ready"] == json!(true) {
+                        let _ = tx.send(v);
+                    }
+                }
+            }
+        });
+        let ready = match rx.recv_timeout(Duration::from_secs(120)) {
+            Ok(v) => v,
+            Err(_) => {
+                let _ = up.kill();
+                panic!(
+                    "modarm up did not become ready within 120 s; see {}/up-{tag}.log",
+                    env!("CARGO_TARGET_TMPDIR")
+                );
+            }
+        };
+        System {
+            _turn: turn,
+            up,
+            ready,
+        }
+    }
+
+    /// An address from the ready line.
+    pub fn addr(&self, key: &str) -> String {
+        self.ready[key].as_str().expect(key).to_string()
+    }
+
+    /// Process ids of the four services.
+    pub fn pids(&self) -> Vec<u32> {
+        self.ready["processes"]
+            .as_array()
+            .expect("processes")
+            .iter()
+            .map(|p| p["pid"].as_u64().expect("pid") as u32)
+            .collect()
+    }
+
+    /// Sends SIGTERM to `modarm up` and waits for it and every service to be gone.
+    pub fn stop(mut self) {
+        let pids = self.pids();
+        let status = Command::new("kill")
+            .args(["-TERM", &self.up.id().to_string()])
+            .status()
+            .expect("kill runs");
+        assert!(status.success());
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            if let Some(s) = self.up.try_wait().expect("wait") {
+                assert!(s.success(), "modarm up exits cleanly on SIGTERM, got {s}");
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "modarm up did not stop within 20 s"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        for pid in pids {
+            let alive = std::fs::read_to_string(format!("/proc/{pid}/cmdline"))
+                .map(|c| c.contains("modarm"))
+                .unwrap_or(false);
+            assert!(
+                !alive,
+                "service process {pid} is still running after modarm up stopped"
+            );
+        }
+    }
+}
+
+impl Drop for System {
+    fn drop(&mut self) {
+        // Only reached when a test failed before stop(): leave nothing behind.
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.up.id().to_string()])
+            .status();
+        let _ = self.up.wait();
+    }
+}
+
+/// A client of master-pc's NDJSON link.
+pub struct Link {
+    reader: BufReader<TcpStream>,
+    writer: TcpStream,
+    /// Telemetry seen while waiting for other messages.
+    pub last_telemetry: Option<Value>,
+    /// Events seen.
+    pub events: Vec<Value>,
+}
+
+impl Link {
+    /// Connects without saying hello.
+    pub fn connect(addr: &str) -> Link {
+        let s = TcpStream::connect(addr).expect("connect to master-pc");
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        Link {
+            reader: BufReader::new(s.try_clone().unwrap()),
+            writer: s,
+            last_telemetry: None,
+            events: Vec::new(),
+        }
+    }
+
+    /// Connects and says hello as an operator; returns the link and the welcome.
+    pub fn operator(addr: &str) -> (Link, Value) {
+        let mut l = Link::connect(addr);
+        l.send_json(
+            &json!({"type":"hello","protocol":1,"client":"e2e","token":TOKEN,"role":"operator"}),
+        );
+        let w = l.next().expect("welcome");
+        assert_eq!(w["type"], "welcome", "{w}");
+        (l, w)
+    }
+
+    /// Sends one raw line (a newline is added).
+    pub fn send_raw(&mut self, line: &str) {
+        self.writer.write_all(line.as_bytes()).unwrap();
+        self.writer.write_all(b"\n").unwrap();
+    }
+
+    /// Sends one JSON message.
+    pub fn send_json(&mut self, v: &Value) {
+        self.send_raw(&v.to_string());
+    }
+
+    /// The next message, or None when the server closed the connection.
+    pub fn next(&mut self) -> Option<Value> {
+        let mut line = String::new();
+        match self.reader.read_line(&mut line) {
+            Ok(0) => None,
+            Ok(_) => Some(serde_json::from_str(&line).expect("server sends JSON lines")),
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => None,
+            Err(e) => panic!("reading from master-pc: {e}"),
+        }
+    }
+
+    /// The next response, keeping telemetry and events aside.
+    pub fn response(&mut self) -> Value {
+        loop {
+            let m = self.next().expect("connection open");
+            match m["type"].as_str() {
+                Some("response") => return m,
+                Some("telemetry") => self.last_telemetry = Some(m),
+                Some("event") => self.events.push(m),
+                _ => panic!("unexpected message {m}"),
+            }
+        }
+    }
+
+    /// Sends a request and returns its response.
+    pub fn request(&mut self, id: u64, op: &str, args: Value) -> Value {
+        self.send_json(&json!({"type":"request","id":id,"op":op,"args":args}));
+        let r = self.response();
+        assert_eq!(r["id"], json!(id), "response carries the request's id: {r}");
+        r
+    }
+
+    /// Waits until a telemetry message satisfies `pred`; panics with the last one after `timeout`.
+    pub fn wait_telemetry(&mut self, timeout: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let m = self.next().expect("connection open");
+            if m["type"] == "telemetry" {
+                if pred(&m) {
+                    return m;
+                }
+                self.last_telemetry = Some(m);
+            } else if m["type"] == "event" {
+                self.events.push(m);
+            }
+            assert!(
+                Instant::now() < deadline,
+                "telemetry condition not met within {timeout:?}; last telemetry: {}",
+                self.last_telemetry.clone().unwrap_or_default()
+            );
+        }
+    }
+}
+
+/// Joint positions of a telemetry message, rad.
+pub fn joints(t: &Value) -> Vec<f64> {
+    t["joints"]
+        .as_array()
+        .expect("joints")
+        .iter()
+        .map(|j| j["q"].as_f64().expect("q"))
+        .collect()
+}
+
+/// Reads `count` input registers from `start` with mbpoll, an independent Modbus client.
+/// Err holds mbpoll's output when it reports a failure (e.g. an exception).
+pub fn mbpoll_input(modbus: &str, start: u16, count: u16) -> Result<Vec<u16>, String> {
+    let (host, port) = modbus.rsplit_once(':').expect("host:port");
+    let out = Command::new("mbpoll")
+        .args([
+            "-m",
+            "tcp",
+            "-a",
+            "1",
+            "-0",
+            "-1",
+            "-t",
+            "3:hex",
+            "-r",
+            &start.to_string(),
+            "-c",
+            &count.to_string(),
+            "-p",
+            port,
+            host,
+        ])
+        .output()
+        .expect("mbpoll is installed (apt-get install mbpoll; .ci/run does it)");
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    if !out.status.success() {
+        return Err(text);
+    }
+    let mut values = Vec::new();
+    for line in text.lines() {
+        if let Some(rest) = line.trim().strip_prefix('[') {
+            if let Some((_, v)) = rest.split_once(':') {
+                let v = v.trim().trim_start_matches("0x");
+                values.push(u16::from_str_radix(v, 16).map_err(|e| format!("{e}: {line}"))?);
+            }
+        }
+    }
+    if values.len() != usize::from(count) {
+        return Err(format!("expected {count} values from mbpoll, got: {text}"));
+    }
+    Ok(values)
+}
