@@ -395,7 +395,9 @@ impl Assembly {
                         unreachable: None,
                     };
                 }
-                let dq = self.dls_step(&jac, &err, lambda, &q[..n], seed);
+                // The pull toward the seed only on the start from the seed:
+                // restarts are for reaching the target at all.
+                let dq = self.dls_step(&jac, &err, lambda, &q[..n], seed, attempt == 0);
                 let mut trial = q;
                 for i in 0..n {
                     let j = &self.joints()[i];
@@ -449,6 +451,7 @@ impl Assembly {
         lambda: f64,
         q: &[f64],
         seed: &[f64],
+        pull: bool,
     ) -> [f64; MAX_JOINTS] {
         let n = self.dof();
         let mut a: Matrix6<f64> = jac * jac.transpose();
@@ -462,7 +465,7 @@ impl Assembly {
         };
         let y = chol.solve(err);
         let mut dq: SMatrix<f64, MAX_JOINTS, 1> = jac.transpose() * y;
-        if n > 6 {
+        if n > 6 && pull {
             // Null-space pull: z − J⁺·J·z with J⁺ = Jᵀ·(J·Jᵀ + λI)⁻¹.
             let mut z = SMatrix::<f64, MAX_JOINTS, 1>::zeros();
             for i in 0..n {
