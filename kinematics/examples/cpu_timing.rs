@@ -20,20 +20,30 @@ fn cpu_ns() -> u64 {
         .unwrap_or(0)
 }
 
-/// Runs `f` in 15 batches of `n` calls; prints the median batch's per-call
-/// CPU time and wall time, in ns.
-fn time(name: &str, n: usize, mut f: impl FnMut(usize)) {
+/// Runs `f` in 9 batches of at least 0.25 s each (the kernel accounts CPU
+/// time in scheduler ticks, so short batches would be quantised); prints
+/// the median batch's per-call CPU time and wall time, in ns.
+fn time(name: &str, mut f: impl FnMut(usize)) {
     if let Some(filter) = std::env::args().nth(1) {
         if !name.contains(&filter) {
             return;
         }
     }
-    for i in 0..n / 10 {
-        f(i);
+    let mut n = 1000;
+    loop {
+        let t = Instant::now();
+        for i in 0..n {
+            f(i);
+        }
+        if t.elapsed().as_secs_f64() > 0.05 {
+            break;
+        }
+        n *= 2;
     }
+    let n = n * 5;
     let mut cpu = Vec::new();
     let mut wall = Vec::new();
-    for _ in 0..15 {
+    for _ in 0..9 {
         let (c0, w0) = (cpu_ns(), Instant::now());
         for i in 0..n {
             f(i);
@@ -43,7 +53,7 @@ fn time(name: &str, n: usize, mut f: impl FnMut(usize)) {
     }
     cpu.sort_by(f64::total_cmp);
     wall.sort_by(f64::total_cmp);
-    println!("{name:45} cpu {:9.1} ns   wall {:9.1} ns", cpu[7], wall[7]);
+    println!("{name:45} cpu {:9.1} ns   wall {:9.1} ns", cpu[4], wall[4]);
 }
 
 fn main() {
@@ -71,25 +81,25 @@ fn main() {
     let ddq = [1.0, -0.5, 0.2, 0.8, -0.3, 0.6];
     let mut tau = [0.0; 6];
     let mut out = [0.0; 6];
-    time("fk paper-6dof (Isometry3)", 200_000, |i| {
+    time("fk paper-6dof (Isometry3)", |i| {
         black_box(paper.fk(black_box(&qs[i & 63])));
     });
-    time("fk_parts paper-6dof (matrix)", 200_000, |i| {
+    time("fk_parts paper-6dof (matrix)", |i| {
         black_box(paper.fk_parts(black_box(&qs[i & 63])));
     });
-    time("fk ref-7dof", 200_000, |i| {
+    time("fk ref-7dof", |i| {
         black_box(seven.fk(black_box(&q7[i & 63])));
     });
-    time("ik analytic, all solutions, paper-6dof", 20_000, |i| {
+    time("ik analytic, all solutions, paper-6dof", |i| {
         black_box(paper.ik_with(black_box(&targets[i & 63]), &[0.0; 6], &opts));
     });
-    time("ik numeric paper-6dof", 2_000, |i| {
+    time("ik numeric paper-6dof", |i| {
         black_box(paper.ik_numeric(black_box(&targets[i & 63]), &[0.0; 6], &opts));
     });
-    time("ik numeric ref-7dof", 2_000, |i| {
+    time("ik numeric ref-7dof", |i| {
         black_box(seven.ik_numeric(black_box(&targets7[i & 63]), &[0.0; 7], &opts));
     });
-    time("rnea paper-6dof", 100_000, |i| {
+    time("rnea paper-6dof", |i| {
         paper.rnea_into(
             black_box(&qs[i & 63]),
             &dq,
@@ -100,11 +110,11 @@ fn main() {
         );
         black_box(tau);
     });
-    time("gravity paper-6dof", 100_000, |i| {
+    time("gravity paper-6dof", |i| {
         paper.gravity_torques_into(black_box(&qs[i & 63]), &payload, &mut tau);
         black_box(tau);
     });
-    time("forward dynamics paper-6dof", 20_000, |i| {
+    time("forward dynamics paper-6dof", |i| {
         paper.forward_dynamics_into(black_box(&qs[i & 63]), &dq, &tau, &payload, &mut out);
         black_box(out);
     });

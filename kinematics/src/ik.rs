@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::assembly::{Assembly, MAX_JOINTS};
 use crate::jacobian::StackJacobian;
-use crate::planes::Candidate;
+use crate::planes::Candidates;
 
 /// Which solver produced a result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -192,6 +192,26 @@ fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
     }
 }
 
+/// A candidate that passed the FK check, before it is returned.
+#[derive(Clone, Copy)]
+struct Checked {
+    q: [f64; MAX_JOINTS],
+    within_limits: bool,
+    pe: f64,
+    re: f64,
+    dist: f64,
+}
+
+impl Checked {
+    const EMPTY: Checked = Checked {
+        q: [0.0; MAX_JOINTS],
+        within_limits: false,
+        pe: 0.0,
+        re: 0.0,
+        dist: 0.0,
+    };
+}
+
 /// SplitMix64: a tiny deterministic generator for restarts.
 struct Restarts(u64);
 
@@ -243,27 +263,32 @@ impl Assembly {
         let n = self.dof();
         let tr = *target.rotation.to_rotation_matrix().matrix();
         let tp = target.translation.vector;
-        let mut candidates: Vec<Candidate> = Vec::with_capacity(8);
+        let mut candidates = Candidates::new();
         planes.solve(&tr, &tp, seed, &mut candidates);
         let task = planes.task();
-        let mut solutions: Vec<IkSolution> = Vec::with_capacity(candidates.len());
+        // Checked candidates stay on the stack; only the returned solutions
+        // are allocated.
+        let mut found = [Checked::EMPTY; 8];
+        let mut count = 0;
         let mut closest = f64::INFINITY;
         // Candidates come grouped by arm configuration, so checking them by
         // FK can reuse the frames of the joints they share.
         let mut prev = [0.0; MAX_JOINTS];
         let mut frames = [(Matrix3::zeros(), Vector3::zeros()); MAX_JOINTS];
         let mut valid = 0;
-        for c in &candidates {
-            let mut q: Vec<f64> = (0..n)
-                .map(|i| {
-                    let j = &self.joints()[i];
-                    fold(c[i], seed[i], j.lower, j.upper)
-                })
-                .collect();
-            if q.iter().any(|v| !v.is_finite()) {
+        for c in candidates.as_slice() {
+            let mut q = [0.0; MAX_JOINTS];
+            let mut finite = true;
+            for i in 0..n {
+                let j = &self.joints()[i];
+                // `+ 0.0` turns −0 into 0 for the printed tables.
+                q[i] = fold(c[i], seed[i], j.lower, j.upper) + 0.0;
+                finite &= q[i].is_finite();
+            }
+            if !finite {
                 continue;
             }
-            let (r, p) = self.fk_resume(&q, &mut prev, &mut frames, &mut valid);
+            let (r, p) = self.fk_resume(&q[..n], &mut prev, &mut frames, &mut valid);
             let (pe, re) = pose_error(&r, &p, &tr, &tp);
             closest = closest.min(pe);
             // Verified by FK: the position always, the orientation where
@@ -273,38 +298,43 @@ impl Assembly {
             {
                 continue;
             }
-            if solutions
-                .iter()
-                .any(|s| s.q.iter().zip(&q).all(|(a, b)| (a - b).abs() < 1e-9))
-            {
+            if found[..count].iter().any(|s| {
+                s.q[..n]
+                    .iter()
+                    .zip(&q[..n])
+                    .all(|(a, b)| (a - b).abs() < 1e-9)
+            }) {
                 continue;
             }
-            let within_limits = self.within_limits(&q, 1e-12);
+            let within_limits = self.within_limits(&q[..n], 1e-12);
             if !within_limits && !opts.keep_outside_limits {
                 continue;
             }
-            for v in q.iter_mut() {
-                if *v == 0.0 {
-                    *v = 0.0;
-                }
-            }
-            solutions.push(IkSolution {
-                q,
-                within_limits,
-                position_error: pe,
-                orientation_error: re,
-            });
-        }
-        let dist = |s: &IkSolution| {
-            s.q.iter()
+            let dist = q[..n]
+                .iter()
                 .zip(seed)
                 .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f64>()
-        };
-        let mut keyed: Vec<(f64, IkSolution)> =
-            solutions.into_iter().map(|s| (dist(&s), s)).collect();
-        keyed.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut solutions: Vec<IkSolution> = keyed.into_iter().map(|(_, s)| s).collect();
+                .sum();
+            found[count] = Checked {
+                q,
+                within_limits,
+                pe,
+                re,
+                dist,
+            };
+            count += 1;
+        }
+        let found = &mut found[..count];
+        found.sort_unstable_by(|a, b| a.dist.total_cmp(&b.dist));
+        let mut solutions: Vec<IkSolution> = found
+            .iter()
+            .map(|s| IkSolution {
+                q: s.q[..n].to_vec(),
+                within_limits: s.within_limits,
+                position_error: s.pe,
+                orientation_error: s.re,
+            })
+            .collect();
         let mut unreachable = None;
         if solutions.is_empty() {
             unreachable = Some(Unreachable::OutOfReach {

@@ -88,6 +88,32 @@ pub(crate) struct Planar {
 /// One candidate from an analytic solver, before verification.
 pub(crate) type Candidate = [f64; 8];
 
+/// Up to 8 candidates on the stack (the most either shape gives).
+pub(crate) struct Candidates {
+    pub(crate) items: [Candidate; 8],
+    pub(crate) len: usize,
+}
+
+impl Candidates {
+    pub(crate) fn new() -> Candidates {
+        Candidates {
+            items: [[0.0; 8]; 8],
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, c: Candidate) {
+        if self.len < self.items.len() {
+            self.items[self.len] = c;
+            self.len += 1;
+        }
+    }
+
+    pub(crate) fn as_slice(&self) -> &[Candidate] {
+        &self.items[..self.len]
+    }
+}
+
 fn parallel(a: &Vector3<f64>, b: &Vector3<f64>) -> bool {
     a.cross(b).norm() < 1e-9
 }
@@ -129,7 +155,7 @@ impl Decomposition {
         r: &Matrix3<f64>,
         p: &Vector3<f64>,
         seed: &[f64],
-        out: &mut Vec<Candidate>,
+        out: &mut Candidates,
     ) {
         match self {
             Decomposition::SphericalWrist(s) => s.solve(r, p, seed, out),
@@ -173,7 +199,7 @@ impl SphericalWrist {
         })
     }
 
-    fn solve(&self, r: &Matrix3<f64>, p: &Vector3<f64>, seed: &[f64], out: &mut Vec<Candidate>) {
+    fn solve(&self, r: &Matrix3<f64>, p: &Vector3<f64>, seed: &[f64], out: &mut Candidates) {
         let h = &self.h;
         let rt = r * self.r_home.transpose();
         let p16 = p - rt * self.p6t - self.p01;
@@ -262,7 +288,7 @@ impl Planar {
         })
     }
 
-    fn solve(&self, r: &Matrix3<f64>, p: &Vector3<f64>, seed: &[f64], out: &mut Vec<Candidate>) {
+    fn solve(&self, r: &Matrix3<f64>, p: &Vector3<f64>, seed: &[f64], out: &mut Candidates) {
         let h = &self.h;
         let a_t = r * self.r_home.transpose() * self.a_home;
         let p1 = p - self.p01;

@@ -38,7 +38,7 @@ fn trig(a: f64, b: f64, c: f64) -> Option<([f64; 2], usize, bool)> {
             false,
         ));
     }
-    let d = x.acos();
+    let d = crate::trig::atan2((1.0 - x * x).max(0.0).sqrt(), x);
     if d < EPS {
         return Some(([phi, 0.0], 1, true));
     }

@@ -174,3 +174,67 @@ fn numeric_solver_agrees_with_analytic_on_the_paper_arm() {
         assert!((x.translation.vector - target.translation.vector).norm() <= 1e-6);
     }
 }
+
+/// Link modules that together shift the chain 60 mm along local x:
+/// Ry(90°)·Tz(60)·Ry(−90°), each Ry built from Rz and Rx turns.
+const ALONG_X_60: &str = "[[module]]\nlink = \"tube\"\ntheta_deg = 90.0\nbeta_deg = -90.0\n\n[[module]]\nlink = \"tube\"\ntheta_deg = -90.0\nh_mm = 60.0\n\n[[module]]\nlink = \"tube\"\ntheta_deg = 90.0\nbeta_deg = 90.0\n\n[[module]]\nlink = \"tube\"\ntheta_deg = -90.0\n\n";
+
+/// Link modules that shift the chain 40 mm along local y: Rx(−90°)·Tz(40)·Rx(90°).
+const ALONG_Y_40: &str = "[[module]]\nlink = \"tube\"\nbeta_deg = -90.0\nh_mm = 40.0\n\n[[module]]\nlink = \"tube\"\nbeta_deg = 90.0\n\n";
+
+#[test]
+fn the_solver_follows_the_structure_not_the_name() {
+    // paper-6dof under another name, with other lengths and a lateral
+    // shoulder offset, is still solved in closed form.
+    let text = include_str!("../data/assemblies/paper-6dof.toml")
+        .replace("name = \"paper-6dof\"", "name = \"my-arm\"")
+        .replace("l_mm = 420.0", "l_mm = 500.0")
+        .replace("h_mm = 310.0", "h_mm = 280.0")
+        .replace(
+            "[[module]]\njoint = \"swing\"\nname = \"j3\"",
+            &format!("{}[[module]]\njoint = \"swing\"\nname = \"j3\"", ALONG_X_60),
+        );
+    let arm =
+        Assembly::from_toml_str(&text, "my-arm.toml", &kinematics::Catalog::builtin()).unwrap();
+    assert_eq!(arm.name(), "my-arm");
+    assert_eq!(arm.ik_solver(), Solver::Analytic);
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    for _ in 0..300 {
+        let q = random_q(&arm, &mut rng);
+        let target = arm.fk(&q);
+        let res = arm.ik(&target, &[0.0; 6]);
+        assert!(res.unreachable.is_none(), "{q:?}");
+        for s in &res.solutions {
+            let x = arm.fk(&s.q);
+            assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
+        }
+    }
+    // Without a spherical wrist the closed form does not apply and the
+    // numerical solver takes over.
+    let offset = include_str!("../data/assemblies/paper-6dof.toml").replace(
+        "[[module]]\njoint = \"swing\"\nname = \"j5\"",
+        &format!("{}[[module]]\njoint = \"swing\"\nname = \"j5\"", ALONG_Y_40),
+    );
+    let arm =
+        Assembly::from_toml_str(&offset, "offset.toml", &kinematics::Catalog::builtin()).unwrap();
+    assert_eq!(arm.ik_solver(), Solver::Numeric);
+}
+
+proptest::proptest! {
+    #[test]
+    fn every_analytic_solution_round_trips_through_fk(
+        t in proptest::array::uniform6(-PI..PI),
+        s in proptest::array::uniform6(-PI..PI),
+    ) {
+        let arm = Assembly::builtin("paper-6dof").unwrap();
+        let target = arm.fk(&t);
+        let res = arm.ik(&target, &s);
+        proptest::prop_assert!(res.unreachable.is_none());
+        for sol in &res.solutions {
+            proptest::prop_assert!(sol.q.iter().all(|v| v.is_finite()));
+            let x = arm.fk(&sol.q);
+            proptest::prop_assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
+            proptest::prop_assert!(sol.orientation_error < 1e-9);
+        }
+    }
+}
