@@ -3,7 +3,9 @@
 use std::collections::BTreeSet;
 use std::f64::consts::{FRAC_PI_2, PI};
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::catalog::{toml_error, Catalog};
@@ -792,10 +794,7 @@ impl Assembly {
     /// Flange pose in the world frame (z up), metres and radians.
     pub fn fk(&self, q: &[f64]) -> Isometry3<f64> {
         let (r, p) = self.fk_parts(q);
-        Isometry3::from_parts(
-            Translation3::from(p),
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
-        )
+        Isometry3::from_parts(Translation3::from(p), quaternion_from_matrix(&r))
     }
 
     /// Each joint's frame (after its motion) in the world: rotation, origin.
@@ -841,6 +840,52 @@ impl Assembly {
     }
 }
 
+/// The unit quaternion of a rotation matrix (Shepperd's method, as
+/// nalgebra's, with one square root and one division instead of three).
+#[inline]
+pub(crate) fn quaternion_from_matrix(m: &Matrix3<f64>) -> UnitQuaternion<f64> {
+    let (m00, m11, m22) = (m[(0, 0)], m[(1, 1)], m[(2, 2)]);
+    let tr = m00 + m11 + m22;
+    let q = if tr > 0.0 {
+        let root = (tr + 1.0).sqrt();
+        let s = 0.5 / root;
+        Quaternion::new(
+            0.5 * root,
+            (m[(2, 1)] - m[(1, 2)]) * s,
+            (m[(0, 2)] - m[(2, 0)]) * s,
+            (m[(1, 0)] - m[(0, 1)]) * s,
+        )
+    } else if m00 > m11 && m00 > m22 {
+        let root = (1.0 + m00 - m11 - m22).sqrt();
+        let s = 0.5 / root;
+        Quaternion::new(
+            (m[(2, 1)] - m[(1, 2)]) * s,
+            0.5 * root,
+            (m[(0, 1)] + m[(1, 0)]) * s,
+            (m[(0, 2)] + m[(2, 0)]) * s,
+        )
+    } else if m11 > m22 {
+        let root = (1.0 + m11 - m00 - m22).sqrt();
+        let s = 0.5 / root;
+        Quaternion::new(
+            (m[(0, 2)] - m[(2, 0)]) * s,
+            (m[(0, 1)] + m[(1, 0)]) * s,
+            0.5 * root,
+            (m[(1, 2)] + m[(2, 1)]) * s,
+        )
+    } else {
+        let root = (1.0 + m22 - m00 - m11).sqrt();
+        let s = 0.5 / root;
+        Quaternion::new(
+            (m[(1, 0)] - m[(0, 1)]) * s,
+            (m[(0, 2)] + m[(2, 0)]) * s,
+            (m[(1, 2)] + m[(2, 1)]) * s,
+            0.5 * root,
+        )
+    };
+    UnitQuaternion::new_unchecked(q)
+}
+
 /// `r ← r·Rz(q)`, touching only the two columns that change.
 #[inline(always)]
 pub(crate) fn turn_z(r: &mut Matrix3<f64>, q: f64) {
@@ -867,6 +912,23 @@ mod tests {
         Assembly::from_toml_str(text, "a.toml", &Catalog::builtin())
             .unwrap_err()
             .to_string()
+    }
+
+    #[test]
+    fn quaternion_matches_nalgebra() {
+        for k in 0..2000 {
+            let axis = Vector3::new(
+                (k as f64 * 0.7).sin(),
+                (k as f64 * 1.3).cos(),
+                (k as f64 * 0.3).sin() + 0.1,
+            );
+            let angle = (k as f64 * 0.917).sin() * PI;
+            let r = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle);
+            let ours = quaternion_from_matrix(r.matrix());
+            let theirs = UnitQuaternion::from_rotation_matrix(&r);
+            assert!(ours.angle_to(&theirs) < 1e-7, "{k}");
+            assert!((ours.to_rotation_matrix().matrix() - r.matrix()).norm() < 1e-14);
+        }
     }
 
     #[test]
