@@ -34,7 +34,7 @@ pub struct UpArgs {
     /// Port of drive-sim's control API, health and metrics.
     #[arg(long, env = "MODARM_SIM_PORT", default_value_t = proto::ports::DRIVE_SIM_HTTP)]
     pub sim_port: u16,
-    /// Pick free ports for every service instead (for tests and benchmarks).
+    /// Pick free ports for every service whose port is not given explicitly (for tests and benchmarks).
     #[arg(long)]
     pub free_ports: bool,
     /// The CAN bus (virtual multicast bus by default).
@@ -46,6 +46,11 @@ pub struct UpArgs {
     /// Seconds to wait for each service to become healthy.
     #[arg(long, default_value_t = 60.0)]
     pub start_timeout: f64,
+    /// Scheduling niceness of the services (-20 to 19): below 0 they win the CPU
+    /// over a browser or a build on the same machine. Needs root or CAP_SYS_NICE;
+    /// without it they run at normal priority, with a warning.
+    #[arg(long, env = "MODARM_NICE", default_value_t = -10, allow_hyphen_values = true)]
+    pub nice: i32,
     /// Print one JSON line with every address and process id once all are healthy.
     #[arg(long)]
     pub json: bool,
@@ -182,12 +187,26 @@ fn plan(a: &UpArgs) -> Vec<Service> {
 /// Starts the system, waits for a signal, stops it.
 pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
     if args.free_ports {
-        args.hmi_port = free_port(&args.host)?;
-        args.master_port = free_port(&args.host)?;
-        args.master_http_port = free_port(&args.host)?;
-        args.modbus_port = free_port(&args.host)?;
-        args.motion_http_port = free_port(&args.host)?;
-        args.sim_port = free_port(&args.host)?;
+        // Ports given explicitly on the command line or in the environment are kept.
+        let given = |name: &str| {
+            std::env::args()
+                .any(|a| a == format!("--{name}") || a.starts_with(&format!("--{name}=")))
+                || std::env::var_os(format!("MODARM_{}", name.to_uppercase().replace('-', "_")))
+                    .is_some()
+        };
+        let host = args.host.clone();
+        for (name, port) in [
+            ("hmi-port", &mut args.hmi_port),
+            ("master-port", &mut args.master_port),
+            ("master-http-port", &mut args.master_http_port),
+            ("modbus-port", &mut args.modbus_port),
+            ("motion-http-port", &mut args.motion_http_port),
+            ("sim-port", &mut args.sim_port),
+        ] {
+            if !given(name) {
+                *port = free_port(&host)?;
+            }
+        }
     }
     let services = plan(&args);
     // Refuse to start anything if a port is taken: a half-started system is worse than none.
@@ -222,13 +241,35 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
     };
 
     let exe = std::env::current_exe().context("cannot find the modarm executable")?;
+    // The cycles of the services are soft real-time: give them the CPU before
+    // anything else on the machine. `nice` sets the priority before exec, so
+    // every thread of the service inherits it.
+    let niced = args.nice != 0
+        && Command::new("nice")
+            .args(["-n", &args.nice.to_string(), "true"])
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+    if args.nice != 0 && !niced {
+        tracing::warn!(
+            nice = args.nice,
+            "cannot change the services' priority (needs root or CAP_SYS_NICE); they run at normal priority"
+        );
+    }
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     let mut running: Vec<Running> = Vec::new();
     let started = (|| -> anyhow::Result<()> {
         for s in &services {
-            let child = Command::new(&exe)
+            let mut command = if niced {
+                let mut c = Command::new("nice");
+                c.args(["-n", &args.nice.to_string()]).arg(&exe);
+                c
+            } else {
+                Command::new(&exe)
+            };
+            let child = command
                 .args(&s.args)
                 .env(SUPERVISED_ENV, "1")
                 .env("MODARM_MASTER_TOKEN", &token)

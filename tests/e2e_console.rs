@@ -3,7 +3,8 @@
 
 mod support;
 
-use std::process::Command;
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
 
 use support::System;
 
@@ -18,16 +19,28 @@ fn console_page_moves_the_arm_in_chromium() {
         std::path::Path::new("/usr/bin/chromium").exists(),
         "Chromium is not installed: apt-get install chromium (bash .ci/setup does it)"
     );
-    let sys = System::start(3);
     let shot = format!("{}/console.png", env!("CARGO_TARGET_TMPDIR"));
-    let out = Command::new("node")
+    let mut node = Command::new("node")
         .arg(format!("{dir}/console.mjs"))
-        .arg(sys.addr("console"))
         .arg(&shot)
-        .output()
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .expect("node runs");
-    let text =
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    // Chromium starts first, so that its start-up load is over before the system runs.
+    let mut stdout = BufReader::new(node.stdout.take().expect("piped"));
+    let mut first = String::new();
+    stdout.read_line(&mut first).expect("node prints");
+    assert_eq!(first.trim(), "browser ready", "Chromium did not start");
+    let sys = System::start(3);
+    let mut stdin = node.stdin.take().expect("piped");
+    writeln!(stdin, "{}", sys.addr("console")).expect("url to node");
+    drop(stdin);
+    let out = node.wait_with_output().expect("node ends");
+    let mut text = String::new();
+    std::io::Read::read_to_string(&mut stdout, &mut text).expect("node output");
+    text += &String::from_utf8_lossy(&out.stderr);
     assert!(
         out.status.success(),
         "the browser scenario failed (screenshot {shot}):\n{text}"

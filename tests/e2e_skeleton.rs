@@ -102,8 +102,78 @@ fn move_j_reaches_the_target_through_every_tier() {
 
     let r = link.request(4, "disable", json!({}));
     assert_eq!(r["ok"], true, "disable: {r}");
+    // Every service reports health and Prometheus metrics; the cyclic ones count
+    // their cycles and deadline misses.
+    for (base, metrics) in [
+        (
+            sys.addr("motion_http"),
+            &[
+                "modarm_motion_ctrl_cycles_total",
+                "modarm_motion_ctrl_deadline_misses_total",
+            ][..],
+        ),
+        (
+            sys.addr("master_http"),
+            &[
+                "modarm_master_cycles_total",
+                "modarm_master_deadline_misses_total",
+            ][..],
+        ),
+        (
+            sys.addr("drive_sim"),
+            &[
+                "modarm_drive_sim_plant_steps_total",
+                "modarm_drive_sim_step_overruns_total",
+            ][..],
+        ),
+        (
+            sys.addr("console").trim_end_matches('/').to_string(),
+            &["modarm_hmi_"][..],
+        ),
+    ] {
+        let health = http_get(&format!("{base}/healthz"));
+        let h: Value = serde_json::from_str(&health).expect("health is json");
+        assert_eq!(h["status"], "ok", "{base}: {health}");
+        let body = http_get(&format!("{base}/metrics"));
+        for m in metrics {
+            let line = body
+                .lines()
+                .find(|l| l.starts_with(m))
+                .unwrap_or_else(|| panic!("{base}/metrics has no {m}"));
+            if m.ends_with("cycles_total") || m.ends_with("steps_total") {
+                let n: f64 = line.rsplit(' ').next().unwrap().parse().unwrap();
+                assert!(n > 100.0, "{line}");
+            }
+        }
+    }
+
     drop(link);
     sys.stop();
+}
+
+fn http_get(url: &str) -> String {
+    ureq::get(url)
+        .call()
+        .unwrap_or_else(|e| panic!("GET {url}: {e}"))
+        .body_mut()
+        .read_to_string()
+        .expect("a text body")
+}
+
+#[test]
+fn a_port_in_use_is_refused_naming_the_port_and_the_service() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_modarm"))
+        .args(["up", "--free-ports", "--master-port", &port.to_string()])
+        .env("MODARM_MASTER_TOKEN", support::TOKEN)
+        .output()
+        .expect("modarm runs");
+    assert!(!out.status.success(), "modarm up must refuse to start");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&port.to_string()), "{err}");
+    assert!(err.contains("master-pc"), "{err}");
+    assert!(err.contains("--master-port"), "{err}");
 }
 
 #[test]

@@ -1,15 +1,15 @@
 // Drives the console in real Chromium: enable, MoveJ in degrees, and watch the readouts arrive.
-// Usage: node console.mjs CONSOLE_URL SCREENSHOT_PATH
+// Usage: node console.mjs SCREENSHOT_PATH, then the console's URL as one line on stdin.
+//
+// Chromium is started before the URL is read, so that its start-up (a second of
+// both cores) is over before the control system under test is started.
 import { chromium } from 'playwright-core';
 import { mkdtempSync } from 'node:fs';
 import { tmpdir } from 'node:os';
 import { join } from 'node:path';
+import { createInterface } from 'node:readline';
 
-const [url, shot] = process.argv.slice(2);
-if (!url) {
-  console.error('usage: node console.mjs CONSOLE_URL [SCREENSHOT_PATH]');
-  process.exit(2);
-}
+const [shot] = process.argv.slice(2);
 const target = [20, -60, 45, 10, 30, -15];
 
 const browser = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'modarm-chromium-')), {
@@ -27,6 +27,12 @@ const fail = async (msg) => {
 };
 const page = browser.pages()[0] ?? await browser.newPage();
 page.on('pageerror', (e) => console.error(`page error: ${e.message}`));
+await page.goto('about:blank');
+console.log('browser ready');
+const lines = createInterface({ input: process.stdin });
+const url = (await lines[Symbol.asyncIterator]().next()).value?.trim();
+lines.close();
+if (!url) await fail('no console URL on stdin');
 try {
   await page.goto(url);
   await page.waitForFunction(() => document.querySelector('#state')?.textContent.trim().toLowerCase() === 'disabled', null, { timeout: 20000 });
@@ -50,3 +56,4 @@ try {
   await fail(e.message);
 }
 await browser.close();
+process.exit(0);

@@ -128,11 +128,13 @@ impl System {
 
 impl Drop for System {
     fn drop(&mut self) {
-        // Only reached when a test failed before stop(): leave nothing behind.
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.up.id().to_string()])
-            .status();
-        let _ = self.up.wait();
+        // A test that failed before stop() leaves nothing behind either.
+        if let Ok(None) = self.up.try_wait() {
+            let _ = Command::new("kill")
+                .args(["-TERM", &self.up.id().to_string()])
+                .status();
+            let _ = self.up.wait();
+        }
     }
 }
 

@@ -240,9 +240,12 @@ impl MasterLink {
             Counters::bump(&self.hub.counters.link_reconnects);
         }
         self.was_up = true;
-        let role_note = match welcome.role {
-            Role::Operator => "as operator".to_string(),
-            Role::Observer => {
+        let role_note = match (welcome.role, self.role) {
+            (Role::Operator, _) => "as operator".to_string(),
+            (Role::Observer, Role::Observer) => {
+                "as observer: no browser is connected, so the operator role is left free".to_string()
+            }
+            (Role::Observer, Role::Operator) => {
                 "as observer: another client holds the operator role, so motion commands will be refused".to_string()
             }
         };
