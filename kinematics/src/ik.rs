@@ -169,13 +169,21 @@ fn pose_error(
         )
         .norm();
     let c = 0.5 * (m.trace() - 1.0);
-    (pe, s.atan2(c))
+    // A verified solution leaves an angle near 0, where atan x = x to
+    // double precision (the x³/3 term is below 1e-24 of it); elsewhere
+    // the fast atan2.
+    let angle = if c > 0.0 && s <= c * 1e-8 {
+        s / c
+    } else {
+        crate::trig::atan2(s, c)
+    };
+    (pe, angle)
 }
 
 /// Brings an angle into the joint's range, the copy nearest the seed.
 fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
     // Nearest whole turn without `f64::round` (a libm call on baseline x86-64).
-    let turns = (q - seed) / TAU;
+    let turns = (q - seed) * (1.0 / TAU);
     let base = q - TAU * ((turns + if turns >= 0.0 { 0.5 } else { -0.5 }) as i64) as f64;
     let inside = |c: f64| c >= lo - 1e-12 && c <= hi + 1e-12;
     // `base` is the copy nearest the seed; if it is outside, the nearest

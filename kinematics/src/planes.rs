@@ -16,7 +16,9 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::assembly::Assembly;
-use crate::subproblems::{rot, rotation, sp1, sp2, sp3, sp4};
+use crate::subproblems::{
+    phase, rot, rot_sc, rotation, sp1, sp1_sc, sp3, sp4, trig_sc, Angle, EPS,
+};
 
 /// Where two or more lines `(point, unit direction)` meet, if they do.
 pub(crate) fn meet(lines: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>> {
@@ -64,6 +66,47 @@ pub(crate) struct SphericalWrist {
     s12: f64,
     /// A unit vector across the flange roll axis.
     u: Vector3<f64>,
+    /// The elbow triangle's fixed part (subproblem 3 on joint 3), if the
+    /// forearm does not lie on joint 3's axis.
+    elbow: Option<Elbow>,
+    /// The wrist's fixed part (subproblem 2 on joints 4 and 5).
+    wrist: Wrist,
+    /// The wrist's second solution is the flip (θ4 + π, −θ5, θ6 + π) of
+    /// the first: joint 5 is square to joints 4 and 6, which are in line
+    /// at θ = 0.
+    flip: bool,
+}
+
+/// `a·cos θ + b·sin θ = c0 − ‖v‖²/2` for joint 3's angle θ: everything but
+/// the distance `‖v‖` from the shoulder to the wrist centre is fixed.
+#[derive(Debug, Clone, PartialEq)]
+struct Elbow {
+    /// `√(a² + b²)`.
+    r: f64,
+    /// The phase `atan2(b, a)` with its sine and cosine.
+    phi: Angle,
+    /// The constant part of the right-hand side.
+    c0: f64,
+}
+
+/// Subproblem 2 for `rot(−h4, θ4)·t = rot(h5, θ5)·h6`: the parts that do
+/// not depend on the target direction `t`.
+#[derive(Debug, Clone, PartialEq)]
+struct Wrist {
+    /// `k1 = −h4`.
+    k1: Vector3<f64>,
+    /// `k2 = h5`.
+    k2: Vector3<f64>,
+    /// `k1·k2`.
+    mu: f64,
+    /// `1 − mu²`.
+    s2: f64,
+    /// `k2·h6`.
+    a2: f64,
+    /// `k1 × k2`.
+    n: Vector3<f64>,
+    /// `‖n‖²`.
+    n2: f64,
 }
 
 /// R·(S S S)·[R]: position, tool pitch and, with the roll joint, roll.
@@ -185,6 +228,18 @@ impl SphericalWrist {
             return None;
         }
         let (p12, p23, p34) = (o[1] - o[0], o[2] - o[1], w - o[2]);
+        // Subproblem 3's fixed part for ‖rot(h3, θ)·p34 + p23‖ = ‖v‖.
+        let p34p = p34 - h[2] * h[2].dot(&p34);
+        let (phi, r) = phase(-p23.dot(&p34p), -p23.dot(&h[2].cross(&p34)));
+        let elbow = (r >= EPS).then(|| Elbow {
+            r,
+            phi,
+            c0: (p34.norm_squared() + p23.norm_squared()) / 2.0 + p23.dot(&h[2]) * h[2].dot(&p34),
+        });
+        let (k1, k2) = (-h[3], h[4]);
+        let mu = k1.dot(&k2);
+        let n = k1.cross(&k2);
+        let square = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).abs() < 1e-12;
         Some(SphericalWrist {
             h,
             p01: o[0],
@@ -196,50 +251,128 @@ impl SphericalWrist {
             d: h[1].dot(&(p12 + p23 + p34)),
             s12: h[2].dot(&h[1]).signum(),
             u: across(&h[5]),
+            elbow,
+            wrist: Wrist {
+                k1,
+                k2,
+                mu,
+                s2: 1.0 - mu * mu,
+                a2: k2.dot(&h[5]),
+                n,
+                n2: n.norm_squared(),
+            },
+            flip: square(&h[3], &h[4]) && square(&h[4], &h[5]) && parallel(&h[3], &h[5]),
         })
     }
 
+    /// Every candidate, computing each trigonometric function once: the
+    /// sines and cosines of the later steps come from the earlier ones by
+    /// angle-sum identities and from the subproblems' own square roots,
+    /// and the wrist flip is free where the wrist allows it.
     fn solve(&self, r: &Matrix3<f64>, p: &Vector3<f64>, seed: &[f64], out: &mut Candidates) {
         let h = &self.h;
+        let Some(elbow) = &self.elbow else {
+            return;
+        };
         let rt = r * self.r_home.transpose();
         let p16 = p - rt * self.p6t - self.p01;
+        // The wrist only needs two directions of the remaining rotation
+        // R36 = rot(h2, −σ)·rot(h1, θ)·rt: turning the vectors is cheaper
+        // than multiplying matrices.
+        let (t6, u6) = (rt * h[5], rt * self.u);
         // Plane 1's attitude about the base: the wrist centre must lie in
-        // the plane the parallel joints move in.
-        let q0s = match sp4(&h[1], &h[0], &p16, self.d) {
-            Some((t, k, _)) => (t, k),
+        // the plane the parallel joints move in (subproblem 4).
+        let pp = p16 - h[0] * h[0].dot(&p16);
+        let (phi0, r0) = phase(h[1].dot(&pp), h[1].dot(&h[0].cross(&p16)));
+        let c0 = self.d - h[1].dot(&h[0]) * h[0].dot(&p16);
+        let (t0s, k0) = trig_sc(r0, phi0, c0).unwrap_or_else(|| {
             // Wrist centre on the base axis: keep the seed's base angle.
-            None => ([-seed[0], 0.0], 1),
-        };
-        for &t0 in &q0s.0[..q0s.1] {
-            let q0 = -t0;
-            let v = rot(&h[0], -q0, &p16) - self.p12;
-            let r0t = rotation(&h[0], -q0) * rt;
+            let (s, c) = crate::trig::sin_cos(-seed[0]);
+            ([(-seed[0], s, c); 2], 1)
+        });
+        for &(t0, s0, c0) in &t0s[..k0] {
+            let v = rot_sc(&h[0], s0, c0, &p16) - self.p12;
+            let (t1, u1) = (rot_sc(&h[0], s0, c0, &t6), rot_sc(&h[0], s0, c0, &u6));
             // Position matching in plane 1: the elbow triangle.
-            let Some((q2s, k2, _)) = sp3(&h[2], &self.p34, &(-self.p23), v.norm()) else {
+            let Some((q2s, k2)) = trig_sc(elbow.r, elbow.phi, elbow.c0 - v.norm_squared() / 2.0)
+            else {
                 continue;
             };
-            for &q2 in &q2s[..k2] {
-                let reach = self.p23 + rot(&h[2], q2, &self.p34);
-                let q1 = sp1(&h[1], &reach, &v).unwrap_or(seed[1]);
-                // Joints 2 and 3 are parallel: one turn of their sum.
-                let r36 = rotation(&h[1], -(q1 + self.s12 * q2)) * r0t;
-                // Attitude matching in plane 2 and the flange roll.
-                let target = r36 * h[5];
-                let (pairs, count) = match sp2(&(-h[3]), &target, &h[4], &h[5]) {
-                    Some(found) => found,
-                    None => {
-                        // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
-                        let q3 = seed[3];
-                        let q4 = sp1(&h[4], &h[5], &rot(&h[3], -q3, &target)).unwrap_or(seed[4]);
-                        ([(q3, q4); 2], 1)
-                    }
-                };
-                let w = r36 * self.u;
-                for &(q3, q4) in &pairs[..count] {
-                    let w = rot(&h[4], -q4, &rot(&h[3], -q3, &w));
-                    let q5 = sp1(&h[5], &self.u, &w).unwrap_or(seed[5]);
-                    out.push([q0, q1, q2, q3, q4, q5, 0.0, 0.0]);
+            for &(q2, s2, c2) in &q2s[..k2] {
+                let reach = self.p23 + rot_sc(&h[2], s2, c2, &self.p34);
+                let (q1, s1, c1) = sp1_sc(&h[1], &reach, &v).unwrap_or_else(|| {
+                    let (s, c) = crate::trig::sin_cos(seed[1]);
+                    (seed[1], s, c)
+                });
+                // Joints 2 and 3 are parallel: one turn of their sum, whose
+                // sine and cosine follow from theirs.
+                let s2 = self.s12 * s2;
+                let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
+                let target = rot_sc(&h[1], -ss, cs, &t1);
+                let w0 = rot_sc(&h[1], -ss, cs, &u1);
+                self.wrist(&target, &w0, [-t0, q1, q2], seed, out);
+            }
+        }
+    }
+
+    /// The wrist's candidates for one arm configuration `arm` whose
+    /// remaining rotation R36 takes the flange axis to `target` and `u` to
+    /// `w0`: attitude matching in plane 2 (subproblem 2), then the flange
+    /// roll (subproblem 1).
+    #[inline]
+    fn wrist(
+        &self,
+        target: &Vector3<f64>,
+        w0: &Vector3<f64>,
+        arm: [f64; 3],
+        seed: &[f64],
+        out: &mut Candidates,
+    ) {
+        let h = &self.h;
+        let wr = &self.wrist;
+        // Subproblem 2: rot(k1, θ4)·target = rot(k2, θ5)·h6.
+        let a1 = wr.k1.dot(target);
+        let alpha = (a1 - wr.mu * wr.a2) / wr.s2;
+        let beta = (wr.a2 - wr.mu * a1) / wr.s2;
+        let g2 = (target.norm_squared() - alpha * alpha - beta * beta - 2.0 * alpha * beta * wr.mu)
+            / wr.n2;
+        let base = wr.k1 * alpha + wr.k2 * beta;
+        let solve =
+            |c: Vector3<f64>| Some((sp1_sc(&wr.k1, target, &c)?, sp1_sc(&wr.k2, &h[5], &c)?));
+        // With the flip, the second pair is the first's mirror; else both
+        // are solved (and either failing means a free angle).
+        let mut flip = false;
+        let found = if g2 <= EPS * EPS {
+            solve(base).map(|one| [one, one]).map(|p| (p, 1))
+        } else {
+            let g = g2.sqrt();
+            match solve(base + wr.n * g) {
+                Some(one) if self.flip => {
+                    flip = true;
+                    Some(([one, one], 1))
                 }
+                Some(one) => solve(base - wr.n * g).map(|two| ([one, two], 2)),
+                None => None,
+            }
+        };
+        let (pairs, count) = found.unwrap_or_else(|| {
+            // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
+            let (s3, c3) = crate::trig::sin_cos(seed[3]);
+            let t = rot_sc(&h[3], -s3, c3, target);
+            let q4 = sp1_sc(&h[4], &h[5], &t).unwrap_or_else(|| {
+                let (s, c) = crate::trig::sin_cos(seed[4]);
+                (seed[4], s, c)
+            });
+            ([((seed[3], s3, c3), q4); 2], 1)
+        });
+        for &((q3, s3, c3), (q4, s4, c4)) in &pairs[..count] {
+            let w = rot_sc(&h[4], -s4, c4, &rot_sc(&h[3], -s3, c3, w0));
+            let q5 = sp1(&h[5], &self.u, &w).unwrap_or(seed[5]);
+            let [q0, q1, q2] = arm;
+            out.push([q0, q1, q2, q3, q4, q5, 0.0, 0.0]);
+            if flip {
+                let pi = std::f64::consts::PI;
+                out.push([q0, q1, q2, q3 + pi, -q4, q5 + pi, 0.0, 0.0]);
             }
         }
     }
@@ -321,5 +454,51 @@ impl Planar {
                 out.push(c);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The same angle up to whole turns.
+    fn same(a: f64, b: f64) -> bool {
+        let d = (a - b).rem_euclid(std::f64::consts::TAU);
+        d.min(std::f64::consts::TAU - d) < 1e-9
+    }
+
+    #[test]
+    fn the_free_wrist_flip_gives_the_solved_second_pair() {
+        let arm = Assembly::builtin("paper-6dof").unwrap();
+        let Some(Decomposition::SphericalWrist(fast)) = arm.planes.clone() else {
+            panic!("paper-6dof has a spherical wrist");
+        };
+        assert!(fast.flip, "paper-6dof's wrist is square and in line");
+        let solved = SphericalWrist {
+            flip: false,
+            ..fast.clone()
+        };
+        let mut flips = 0;
+        for k in 0..500 {
+            let q: Vec<f64> = (0..6)
+                .map(|i| ((k * 7 + i * 13) as f64 * 0.37).sin() * 3.0)
+                .collect();
+            let (r, p) = arm.fk_parts(&q);
+            let seed = [0.1; 6];
+            let (mut a, mut b) = (Candidates::new(), Candidates::new());
+            fast.solve(&r, &p, &seed, &mut a);
+            solved.solve(&r, &p, &seed, &mut b);
+            assert_eq!(a.len, b.len, "{q:?}");
+            for c in a.as_slice() {
+                assert!(
+                    b.as_slice()
+                        .iter()
+                        .any(|d| (0..6).all(|i| same(c[i], d[i]))),
+                    "{c:?} from the flip is not a solved candidate for {q:?}"
+                );
+            }
+            flips += usize::from(a.len == 8);
+        }
+        assert!(flips > 400, "only {flips} poses had eight candidates");
     }
 }

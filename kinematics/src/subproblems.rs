@@ -13,12 +13,70 @@ pub(crate) fn rot(k: &Vector3<f64>, theta: f64, p: &Vector3<f64>) -> Vector3<f64
     p * c + k.cross(p) * s + k * (k.dot(p) * (1.0 - c))
 }
 
+/// `rot(k, θ)·p` given `sin θ` and `cos θ`.
+#[inline(always)]
+pub(crate) fn rot_sc(k: &Vector3<f64>, s: f64, c: f64, p: &Vector3<f64>) -> Vector3<f64> {
+    p * c + k.cross(p) * s + k * (k.dot(p) * (1.0 - c))
+}
+
 /// The rotation matrix `rot(k, θ)` for a unit axis `k` (Rodrigues).
 #[inline]
 pub(crate) fn rotation(k: &Vector3<f64>, theta: f64) -> Matrix3<f64> {
     let (s, c) = crate::trig::sin_cos(theta);
+    rotation_sc(k, s, c)
+}
+
+/// The rotation matrix `rot(k, θ)` given `sin θ` and `cos θ`.
+#[inline(always)]
+pub(crate) fn rotation_sc(k: &Vector3<f64>, s: f64, c: f64) -> Matrix3<f64> {
     let kx = Matrix3::new(0.0, -k.z, k.y, k.z, 0.0, -k.x, -k.y, k.x, 0.0);
     Matrix3::identity() * c + kx * s + k * k.transpose() * (1.0 - c)
+}
+
+/// An angle with its sine and cosine: `(θ, sin θ, cos θ)`.
+pub(crate) type Angle = (f64, f64, f64);
+
+/// Solutions of `a·cos θ + b·sin θ = c` as [`trig`] gives them, each with
+/// its sine and cosine from the same square roots (no sine–cosine call).
+/// `phi` is `(atan2(b, a), b/r, a/r)` with `r = √(a² + b²)`, when the
+/// caller already knows it.
+#[inline]
+pub(crate) fn trig_sc(r: f64, phi: Angle, c: f64) -> Option<([Angle; 2], usize)> {
+    if r < EPS {
+        return None;
+    }
+    let (p, sp, cp) = phi;
+    let x = c / r;
+    if x.abs() > 1.0 {
+        let one = if x > 0.0 {
+            phi
+        } else {
+            (p + std::f64::consts::PI, -sp, -cp)
+        };
+        return Some(([one, one], 1));
+    }
+    let sd = (1.0 - x * x).max(0.0).sqrt();
+    let d = crate::trig::atan2(sd, x);
+    if d < EPS {
+        return Some(([phi, phi], 1));
+    }
+    // φ ± δ by the angle-sum identities.
+    Some((
+        [
+            (p + d, sp * x + cp * sd, cp * x - sp * sd),
+            (p - d, sp * x - cp * sd, cp * x + sp * sd),
+        ],
+        2,
+    ))
+}
+
+/// `(atan2(b, a), b/r, a/r, r)` with `r = √(a² + b²)`: the phase of
+/// `a·cos θ + b·sin θ`.
+#[inline]
+pub(crate) fn phase(a: f64, b: f64) -> (Angle, f64) {
+    let r = (a * a + b * b).sqrt();
+    let inv = if r > 0.0 { 1.0 / r } else { 0.0 };
+    ((crate::trig::atan2(b, a), b * inv, a * inv), r)
 }
 
 /// Solutions of `a·cos θ + b·sin θ = c`: two, one (tangent), none exact
@@ -51,10 +109,25 @@ fn trig(a: f64, b: f64, c: f64) -> Option<([f64; 2], usize, bool)> {
 pub(crate) fn sp1(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<f64> {
     let a = p1 - k * k.dot(p1);
     let b = p2 - k * k.dot(p2);
-    if a.norm() < EPS || b.norm() < EPS {
+    if a.norm_squared() < EPS * EPS || b.norm_squared() < EPS * EPS {
         return None;
     }
     Some(crate::trig::atan2(k.dot(&a.cross(&b)), a.dot(&b)))
+}
+
+/// [`sp1`] with the angle's sine and cosine (from one square root).
+#[inline]
+pub(crate) fn sp1_sc(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Angle> {
+    let a = p1 - k * k.dot(p1);
+    let b = p2 - k * k.dot(p2);
+    let (na, nb) = (a.norm_squared(), b.norm_squared());
+    if na < EPS * EPS || nb < EPS * EPS {
+        return None;
+    }
+    let (y, x) = (k.dot(&a.cross(&b)), a.dot(&b));
+    // a and b are both across k, so x² + y² = |a|²·|b|².
+    let inv = 1.0 / (na * nb).sqrt();
+    Some((crate::trig::atan2(y, x), y * inv, x * inv))
 }
 
 /// Subproblem 3: θ with `‖rot(k, θ)·p1 − p2‖ = d`. Returns the angles, how
@@ -83,32 +156,4 @@ pub(crate) fn sp4(
 ) -> Option<([f64; 2], usize, bool)> {
     let pp = p - k * k.dot(p);
     trig(h.dot(&pp), h.dot(&k.cross(p)), d - h.dot(k) * k.dot(p))
-}
-
-/// Subproblem 2: (θ1, θ2) with `rot(k1, θ1)·p1 = rot(k2, θ2)·p2` for
-/// non-parallel unit axes. Up to two pairs; `None` when either vector lies
-/// on its axis (a free angle).
-pub(crate) fn sp2(
-    k1: &Vector3<f64>,
-    p1: &Vector3<f64>,
-    k2: &Vector3<f64>,
-    p2: &Vector3<f64>,
-) -> Option<([(f64, f64); 2], usize)> {
-    let mu = k1.dot(k2);
-    let s2 = 1.0 - mu * mu;
-    let (a1, a2) = (k1.dot(p1), k2.dot(p2));
-    let alpha = (a1 - mu * a2) / s2;
-    let beta = (a2 - mu * a1) / s2;
-    let n = k1.cross(k2);
-    let g2 = (p1.norm_squared() - alpha * alpha - beta * beta - 2.0 * alpha * beta * mu)
-        / n.norm_squared();
-    let base = k1 * alpha + k2 * beta;
-    let solve =
-        |c: Vector3<f64>| -> Option<(f64, f64)> { Some((sp1(k1, p1, &c)?, sp1(k2, p2, &c)?)) };
-    if g2 <= EPS * EPS {
-        let one = solve(base)?;
-        return Some(([one, one], 1));
-    }
-    let g = g2.sqrt();
-    Some(([solve(base + n * g)?, solve(base - n * g)?], 2))
 }
