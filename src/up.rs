@@ -51,6 +51,13 @@ pub struct UpArgs {
     /// without it they run at normal priority, with a warning.
     #[arg(long, env = "MODARM_NICE", default_value_t = -10, allow_hyphen_values = true)]
     pub nice: i32,
+    /// Real-time priority (SCHED_FIFO, 1–99) of the cyclic services (drive-sim,
+    /// motion-ctrl, master-pc), as a controller on a real cell runs its cycles;
+    /// 0 leaves them to the normal scheduler. Needs root or CAP_SYS_NICE; without
+    /// it they fall back to `--nice`, with a warning. The kernel's real-time
+    /// throttling keeps 5 % of each core for everything else.
+    #[arg(long, env = "MODARM_RT_PRIORITY", default_value_t = 20)]
+    pub rt_priority: u8,
     /// Print one JSON line with every address and process id once all are healthy.
     #[arg(long)]
     pub json: bool,
@@ -242,18 +249,29 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
 
     let exe = std::env::current_exe().context("cannot find the modarm executable")?;
     // The cycles of the services are soft real-time: give them the CPU before
-    // anything else on the machine. `nice` sets the priority before exec, so
-    // every thread of the service inherits it.
-    let niced = args.nice != 0
-        && Command::new("nice")
-            .args(["-n", &args.nice.to_string(), "true"])
+    // anything else on the machine.
+    let allowed = |program: &str, flags: &[String]| {
+        Command::new(program)
+            .args(flags)
+            .arg("true")
             .stderr(Stdio::null())
             .status()
-            .is_ok_and(|s| s.success());
+            .is_ok_and(|s| s.success())
+    };
+    let rt = ["-f".to_string(), args.rt_priority.to_string()];
+    let nice = ["-n".to_string(), args.nice.to_string()];
+    let realtime = args.rt_priority > 0 && allowed("chrt", &rt);
+    let niced = args.nice != 0 && allowed("nice", &nice);
+    if args.rt_priority > 0 && !realtime {
+        tracing::warn!(
+            rt_priority = args.rt_priority,
+            "cannot give the cyclic services real-time priority (needs root or CAP_SYS_NICE)"
+        );
+    }
     if args.nice != 0 && !niced {
         tracing::warn!(
             nice = args.nice,
-            "cannot change the services' priority (needs root or CAP_SYS_NICE); they run at normal priority"
+            "cannot change the services' niceness (needs root or CAP_SYS_NICE); they run at normal priority"
         );
     }
     let runtime = tokio::runtime::Builder::new_current_thread()
@@ -262,9 +280,15 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
     let mut running: Vec<Running> = Vec::new();
     let started = (|| -> anyhow::Result<()> {
         for s in &services {
-            let mut command = if niced {
+            // `chrt` and `nice` set the policy before exec, so every thread of
+            // the service inherits it.
+            let mut command = if realtime && s.name != "upper-hmi" {
+                let mut c = Command::new("chrt");
+                c.args(&rt).arg(&exe);
+                c
+            } else if niced {
                 let mut c = Command::new("nice");
-                c.args(["-n", &args.nice.to_string()]).arg(&exe);
+                c.args(&nice).arg(&exe);
                 c
             } else {
                 Command::new(&exe)
