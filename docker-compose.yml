@@ -51,6 +51,8 @@ services:
       MODARM_CAN: udp-broadcast://${MODARM_CAN_BROADCAST:-172.30.0.255}:47000
       MODARM_MODBUS_LISTEN: 0.0.0.0:502
       MODARM_MOTION_CTRL_HTTP: 0.0.0.0:7201
+      # Bus cycles the master's sequence may stand still before a quick stop.
+      MODARM_WATCHDOG_CYCLES: ${MODARM_WATCHDOG_CYCLES:-3}
       MODARM_ASSEMBLY: ${MODARM_ASSEMBLY:-paper-6dof}
       RUST_LOG: ${RUST_LOG:-info}
     networks: [fieldbus, can]

@@ -162,6 +162,23 @@ def tcp_probe(from_container, ip, port):
     return r.returncode == 0, (r.stdout + r.stderr).strip()
 
 
+def prioritise(container, nice):
+    """Sets every thread of the container's service to `nice`, as `modarm up` does on one host.
+
+    The cycles are soft real-time (2 ms, a watchdog of 3 cycles); on a busy CI
+    host at nice 0 the services miss enough deadlines to trip it. Threads
+    started later inherit the value.
+    """
+    if nice == 0:
+        return
+    pid = inspect(container)["State"]["Pid"]
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except ProcessLookupError:
+            pass  # a thread that ended meanwhile
+
+
 def isolation(c, outsider):
     """Who reaches whom: the fieldbus and the plant API stay inside their networks."""
     mc, ds, mp = (addresses(c[s]) for s in ("motion-ctrl", "drive-sim", "master-pc"))
@@ -200,8 +217,12 @@ def isolation(c, outsider):
         )
 
 
-def scenario(base, c, outsider):
+def scenario(base, c, outsider, nice):
     con = None
+    for cid in c.values():
+        prioritise(cid, nice)
+    # Before anything is enabled: the probes cost CPU, and no watchdog runs yet.
+    isolation(c, outsider)
 
     def health():
         status, h = http_json(base + "/healthz")
@@ -250,8 +271,6 @@ def scenario(base, c, outsider):
 
     step("move_j: telemetry reaches the target (WebSocket and /api/state)", move(TARGET))
 
-    isolation(c, outsider)
-
     ds = c["drive-sim"]
     restarts_before = inspect(ds)["RestartCount"]
 
@@ -285,6 +304,7 @@ def scenario(base, c, outsider):
             i = inspect(ds)
             health = i["State"].get("Health", {}).get("Status")
             if i["RestartCount"] > restarts_before and i["State"]["Running"] and health == "healthy":
+                prioritise(ds, nice)
                 return
             time.sleep(0.5)
         raise CheckFailed(f"drive-sim not restarted and healthy within 60 s (restarts {i['RestartCount']}, health {health})")
@@ -326,13 +346,19 @@ def main():
         help="a service's container id (all four are needed)",
     )
     p.add_argument("--outsider", required=True, help="a running container outside the stack's networks")
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=-10,
+        help="niceness for the services' threads (modarm up's default; 0 leaves them alone)",
+    )
     a = p.parse_args()
     c = dict(x.split("=", 1) for x in a.container)
     missing = {"upper-hmi", "master-pc", "motion-ctrl", "drive-sim"} - set(c)
     if missing:
         p.error(f"give --container for {sorted(missing)}")
     try:
-        scenario(a.console.rstrip("/"), c, a.outsider)
+        scenario(a.console.rstrip("/"), c, a.outsider, a.nice)
     except CheckFailed:
         pass
     failed = results.count(False)
