@@ -3,7 +3,7 @@
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use kinematics::{Assembly, IkOptions};
+use kinematics::{AnalyticSolutions, Assembly, IkOptions};
 
 fn configs(arm: &Assembly, count: usize) -> Vec<Vec<f64>> {
     (0..count)
@@ -64,6 +64,17 @@ fn bench(c: &mut Criterion) {
             black_box(paper.ik_with(black_box(&targets[k]), &seed, &opts))
         })
     });
+    let mut out = AnalyticSolutions::new();
+    c.bench_function(
+        "ik analytic into, all solutions paper-6dof (no allocation)",
+        |b| {
+            b.iter(|| {
+                k = (k + 1) % targets.len();
+                black_box(paper.ik_analytic_into(black_box(&targets[k]), &seed, &opts, &mut out));
+                black_box(out.solutions().len())
+            })
+        },
+    );
     c.bench_function("ik numeric paper-6dof", |b| {
         b.iter(|| {
             k = (k + 1) % targets.len();

@@ -10,7 +10,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use kinematics::{Assembly, IkOptions, GRAVITY};
+use kinematics::{AnalyticSolutions, Assembly, IkOptions, GRAVITY};
 
 /// Nanoseconds this thread has run on a CPU.
 fn cpu_ns() -> u64 {
@@ -92,6 +92,16 @@ fn main() {
     });
     time("ik analytic, all solutions, paper-6dof", |i| {
         black_box(paper.ik_with(black_box(&targets[i & 63]), &[0.0; 6], &opts));
+    });
+    let mut solutions = AnalyticSolutions::new();
+    time("ik analytic into, all solutions, paper-6dof", |i| {
+        paper.ik_analytic_into(
+            black_box(&targets[i & 63]),
+            &[0.0; 6],
+            &opts,
+            &mut solutions,
+        );
+        black_box(solutions.solutions().len());
     });
     time("ik numeric paper-6dof", |i| {
         black_box(paper.ik_numeric(black_box(&targets[i & 63]), &[0.0; 6], &opts));

@@ -752,45 +752,6 @@ impl Assembly {
         (r, p)
     }
 
-    /// FK that reuses the frames of the previous call: `frames[i]` holds
-    /// the state after joint i for `prev`; joints up to the first one where
-    /// `q` differs from `prev` are not recomputed. For checking many
-    /// solutions that share their first joints (analytic IK). Updates both.
-    pub(crate) fn fk_resume(
-        &self,
-        q: &[f64],
-        prev: &mut [f64; MAX_JOINTS],
-        frames: &mut [(Matrix3<f64>, Vector3<f64>); MAX_JOINTS],
-        valid: &mut usize,
-    ) -> (Matrix3<f64>, Vector3<f64>) {
-        let n = self.chain.len();
-        let mut start = 0;
-        while start < (*valid).min(n) && prev[start] == q[start] {
-            start += 1;
-        }
-        let (mut r, mut p) = if start == 0 {
-            (Matrix3::identity(), Vector3::zeros())
-        } else {
-            frames[start - 1]
-        };
-        for i in start..n {
-            let link = &self.chain[i];
-            link.apply_offset(&r, &mut p);
-            link.apply_pre(&mut r);
-            if link.prismatic {
-                p += r.column(2) * q[i];
-            } else {
-                turn_z(&mut r, q[i]);
-            }
-            frames[i] = (r, p);
-            prev[i] = q[i];
-        }
-        *valid = n;
-        p += r * self.tool_t;
-        r *= self.tool_r;
-        (r, p)
-    }
-
     /// Flange pose in the world frame (z up), metres and radians.
     pub fn fk(&self, q: &[f64]) -> Isometry3<f64> {
         let (r, p) = self.fk_parts(q);

@@ -200,24 +200,260 @@ fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
     }
 }
 
-/// A candidate that passed the FK check, before it is returned.
-#[derive(Clone, Copy)]
-struct Checked {
-    q: [f64; MAX_JOINTS],
-    within_limits: bool,
-    pe: f64,
-    re: f64,
+/// One analytic solution, on the stack.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AnalyticSolution {
+    /// Joint values, rad; entries from `dof` on are 0.
+    pub q: [f64; MAX_JOINTS],
+    /// How many entries of `q` are joints.
+    pub dof: usize,
+    /// True when every joint is inside its limits.
+    pub within_limits: bool,
+    /// Flange position error against the target, m.
+    pub position_error: f64,
+    /// Orientation error against the target, rad.
+    pub orientation_error: f64,
+    /// Squared distance from the seed, rad².
     dist: f64,
 }
 
-impl Checked {
-    const EMPTY: Checked = Checked {
+impl AnalyticSolution {
+    const EMPTY: AnalyticSolution = AnalyticSolution {
         q: [0.0; MAX_JOINTS],
+        dof: 0,
         within_limits: false,
-        pe: 0.0,
-        re: 0.0,
+        position_error: 0.0,
+        orientation_error: 0.0,
         dist: 0.0,
     };
+
+    /// The joint values, one per joint.
+    pub fn joints(&self) -> &[f64] {
+        &self.q[..self.dof]
+    }
+
+    /// The same solution as the allocating API returns it.
+    pub fn to_solution(&self) -> IkSolution {
+        IkSolution {
+            q: self.joints().to_vec(),
+            within_limits: self.within_limits,
+            position_error: self.position_error,
+            orientation_error: self.orientation_error,
+        }
+    }
+}
+
+/// The analytic solver's answer without allocation: up to 8 verified
+/// solutions in place, filled by [`Assembly::ik_analytic_into`] and reusable
+/// from call to call.
+#[derive(Debug, Clone)]
+pub struct AnalyticSolutions {
+    /// What the solutions honour.
+    task: Task,
+    /// The checked solutions: first those that solve the whole target,
+    /// nearest the seed first, then (reduced arms only) those that honour
+    /// only the task, smallest orientation error first.
+    items: [AnalyticSolution; 8],
+    /// How many items solve the whole target.
+    full: usize,
+    /// How many items there are.
+    len: usize,
+    /// The smallest position error of any finite candidate, m (∞ if none).
+    closest: f64,
+    /// The target's distance from the base, m: how far out of reach it is
+    /// when no candidate was finite.
+    target_distance: f64,
+}
+
+impl Default for AnalyticSolutions {
+    fn default() -> AnalyticSolutions {
+        AnalyticSolutions::new()
+    }
+}
+
+impl AnalyticSolutions {
+    /// An empty answer, to pass to [`Assembly::ik_analytic_into`].
+    pub fn new() -> AnalyticSolutions {
+        AnalyticSolutions {
+            task: Task::FullPose,
+            items: [AnalyticSolution::EMPTY; 8],
+            full: 0,
+            len: 0,
+            closest: f64::INFINITY,
+            target_distance: 0.0,
+        }
+    }
+
+    /// What the solutions honour.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+
+    /// The solutions of the whole target, nearest the seed first; empty
+    /// when it is unreachable.
+    pub fn solutions(&self) -> &[AnalyticSolution] {
+        &self.items[..self.full]
+    }
+
+    /// For a reduced arm that honours its task but not the rest of the
+    /// orientation: those solutions, smallest orientation error first.
+    /// Empty when there are full solutions or none at all.
+    pub fn nearest(&self) -> &[AnalyticSolution] {
+        if self.full > 0 {
+            &[]
+        } else {
+            &self.items[..self.len]
+        }
+    }
+
+    /// How far the target is out of reach, m, when no candidate reaches
+    /// its position; `None` when one does.
+    pub fn out_of_reach_by(&self) -> Option<f64> {
+        (self.len == 0).then(|| {
+            if self.closest.is_finite() {
+                self.closest
+            } else {
+                self.target_distance
+            }
+        })
+    }
+
+    /// Position plus orientation error of the first solution, or the
+    /// closest position error when there is none.
+    pub fn residual(&self) -> f64 {
+        self.solutions()
+            .first()
+            .map_or(self.closest, |s| s.position_error + s.orientation_error)
+    }
+
+    /// The same answer as [`Assembly::ik_analytic`] gives (allocates).
+    pub fn to_result(&self) -> IkResult {
+        let unreachable = if let Some(by) = self.out_of_reach_by() {
+            Some(Unreachable::OutOfReach { by })
+        } else if self.full == 0 {
+            let nearest: Vec<IkSolution> = self.nearest().iter().map(|s| s.to_solution()).collect();
+            Some(Unreachable::Orientation {
+                task: self.task,
+                error: nearest[0].orientation_error,
+                nearest,
+            })
+        } else {
+            None
+        };
+        IkResult {
+            solver: Solver::Analytic,
+            task: self.task,
+            solutions: self.solutions().iter().map(|s| s.to_solution()).collect(),
+            iterations: 0,
+            restarts: 0,
+            residual: self.residual(),
+            unreachable,
+        }
+    }
+}
+
+/// Sorts by `key`, stable, in place and without allocating (insertion
+/// sort: at most 8 items).
+fn sort_small(items: &mut [AnalyticSolution], key: impl Fn(&AnalyticSolution) -> f64) {
+    for i in 1..items.len() {
+        let mut j = i;
+        while j > 0 && key(&items[j - 1]).total_cmp(&key(&items[j])).is_gt() {
+            items.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+}
+
+/// FK of candidates against one target, sharing the arm joints they have
+/// in common. It is the whole chain of each candidate's own angles; only
+/// the frame the comparison is made in changes: with `A`, `a` the frame
+/// after the shared joints and `Rw`, `w` the rest of the chain (tool
+/// included), the flange is `R = A·Rw`, `p = a + A·w`, so
+/// `‖tp − p‖ = ‖Aᵀ·(tp − a) − w‖` and `tr·Rᵀ` is `Aᵀ·tr·Rwᵀ` turned by `A`
+/// (the same rotation angle). The target is moved into `A` once per arm
+/// configuration instead of every candidate's flange into the world.
+struct FkCheck<'a> {
+    /// The arm.
+    asm: &'a Assembly,
+    /// How many leading joints candidates share.
+    split: usize,
+    /// `tr·tool_rᵀ`: the target orientation with the tool taken off.
+    trt: Matrix3<f64>,
+    /// The target position, world.
+    tp: Vector3<f64>,
+    /// The shared joints' values the frames below are for.
+    prev: [f64; MAX_JOINTS],
+    /// The frame after each shared joint for `prev`.
+    frames: [(Matrix3<f64>, Vector3<f64>); MAX_JOINTS],
+    /// How many entries of `prev` and `frames` are valid.
+    valid: usize,
+    /// `Aᵀ·tr·tool_rᵀ` for the shared joints `prev`.
+    m: Matrix3<f64>,
+    /// `Aᵀ·(tp − a)` for the shared joints `prev`.
+    tl: Vector3<f64>,
+}
+
+impl<'a> FkCheck<'a> {
+    fn new(asm: &'a Assembly, split: usize, tr: &Matrix3<f64>, tp: &Vector3<f64>) -> FkCheck<'a> {
+        let trt = tr * asm.tool_r.transpose();
+        FkCheck {
+            asm,
+            split: split.min(asm.dof()),
+            trt,
+            tp: *tp,
+            prev: [0.0; MAX_JOINTS],
+            frames: [(Matrix3::identity(), Vector3::zeros()); MAX_JOINTS],
+            valid: 0,
+            // With no shared joints, A is the identity.
+            m: trt,
+            tl: *tp,
+        }
+    }
+
+    /// Position and orientation error of the flange at `q` against the target.
+    #[inline]
+    fn check(&mut self, q: &[f64]) -> (f64, f64) {
+        let chain = &self.asm.chain;
+        let k = self.split;
+        let mut start = 0;
+        while start < self.valid && self.prev[start] == q[start] {
+            start += 1;
+        }
+        if start < k || self.valid < k {
+            let (mut r, mut p) = if start == 0 {
+                (Matrix3::identity(), Vector3::zeros())
+            } else {
+                self.frames[start - 1]
+            };
+            for i in start..k {
+                step(&chain[i], &mut r, &mut p, q[i]);
+                self.frames[i] = (r, p);
+                self.prev[i] = q[i];
+            }
+            self.valid = k;
+            self.m = r.transpose() * self.trt;
+            self.tl = r.transpose() * (self.tp - p);
+        }
+        let mut r = Matrix3::identity();
+        let mut p = Vector3::zeros();
+        for i in k..q.len() {
+            step(&chain[i], &mut r, &mut p, q[i]);
+        }
+        p += r * self.asm.tool_t;
+        pose_error(&r, &p, &self.m, &self.tl)
+    }
+}
+
+/// One joint of the chain: its fixed transform, then its motion.
+#[inline(always)]
+fn step(link: &crate::assembly::ChainJoint, r: &mut Matrix3<f64>, p: &mut Vector3<f64>, q: f64) {
+    link.apply_offset(r, p);
+    link.apply_pre(r);
+    if link.prismatic {
+        *p += r.column(2) * q;
+    } else {
+        crate::assembly::turn_z(r, q);
+    }
 }
 
 /// SplitMix64: a tiny deterministic generator for restarts.
@@ -260,30 +496,49 @@ impl Assembly {
     }
 
     /// The analytic solver alone; `None` when the chain has no
-    /// configuration-plane decomposition.
+    /// configuration-plane decomposition. Allocates the result; see
+    /// [`Assembly::ik_analytic_into`] for the same without allocation.
     pub fn ik_analytic(
         &self,
         target: &Isometry3<f64>,
         seed: &[f64],
         opts: &IkOptions,
     ) -> Option<IkResult> {
-        let planes = self.planes.as_ref()?;
+        let mut out = AnalyticSolutions::new();
+        self.ik_analytic_into(target, seed, opts, &mut out)
+            .then(|| out.to_result())
+    }
+
+    /// The analytic solver into `out`, without allocating: every solution,
+    /// each verified by FK of its returned angles, nearest `seed` first.
+    /// Returns false (and leaves `out` empty) when the chain has no
+    /// configuration-plane decomposition.
+    pub fn ik_analytic_into(
+        &self,
+        target: &Isometry3<f64>,
+        seed: &[f64],
+        opts: &IkOptions,
+        out: &mut AnalyticSolutions,
+    ) -> bool {
+        assert_eq!(seed.len(), self.dof(), "ik needs one seed value per joint");
+        out.full = 0;
+        out.len = 0;
+        out.closest = f64::INFINITY;
+        let Some(planes) = self.planes.as_ref() else {
+            return false;
+        };
         let n = self.dof();
         let tr = *target.rotation.to_rotation_matrix().matrix();
         let tp = target.translation.vector;
         let mut candidates = Candidates::new();
         planes.solve(&tr, &tp, seed, &mut candidates);
         let task = planes.task();
-        // Checked candidates stay on the stack; only the returned solutions
-        // are allocated.
-        let mut found = [Checked::EMPTY; 8];
-        let mut count = 0;
-        let mut closest = f64::INFINITY;
+        out.task = task;
+        out.target_distance = tp.norm();
         // Candidates come grouped by arm configuration, so checking them by
-        // FK can reuse the frames of the joints they share.
-        let mut prev = [0.0; MAX_JOINTS];
-        let mut frames = [(Matrix3::zeros(), Vector3::zeros()); MAX_JOINTS];
-        let mut valid = 0;
+        // FK can share the frames of the arm joints.
+        let mut fk = FkCheck::new(self, planes.arm_joints(), &tr, &tp);
+        let mut count = 0;
         for c in candidates.as_slice() {
             let mut q = [0.0; MAX_JOINTS];
             let mut finite = true;
@@ -296,9 +551,8 @@ impl Assembly {
             if !finite {
                 continue;
             }
-            let (r, p) = self.fk_resume(&q[..n], &mut prev, &mut frames, &mut valid);
-            let (pe, re) = pose_error(&r, &p, &tr, &tp);
-            closest = closest.min(pe);
+            let (pe, re) = fk.check(&q[..n]);
+            out.closest = out.closest.min(pe);
             // Verified by FK: the position always, the orientation where
             // the task asks for all of it.
             if pe > opts.position_tolerance
@@ -306,7 +560,7 @@ impl Assembly {
             {
                 continue;
             }
-            if found[..count].iter().any(|s| {
+            if out.items[..count].iter().any(|s| {
                 s.q[..n]
                     .iter()
                     .zip(&q[..n])
@@ -323,64 +577,38 @@ impl Assembly {
                 .zip(seed)
                 .map(|(a, b)| (a - b) * (a - b))
                 .sum();
-            found[count] = Checked {
+            out.items[count] = AnalyticSolution {
                 q,
+                dof: n,
                 within_limits,
-                pe,
-                re,
+                position_error: pe,
+                orientation_error: re,
                 dist,
             };
             count += 1;
         }
-        let found = &mut found[..count];
-        found.sort_unstable_by(|a, b| a.dist.total_cmp(&b.dist));
-        let mut solutions: Vec<IkSolution> = found
-            .iter()
-            .map(|s| IkSolution {
-                q: s.q[..n].to_vec(),
-                within_limits: s.within_limits,
-                position_error: s.pe,
-                orientation_error: s.re,
-            })
-            .collect();
-        let mut unreachable = None;
-        if solutions.is_empty() {
-            unreachable = Some(Unreachable::OutOfReach {
-                by: if closest.is_finite() {
-                    closest
-                } else {
-                    tp.norm()
-                },
-            });
-        } else if task != Task::FullPose {
+        let items = &mut out.items[..count];
+        sort_small(items, |s| s.dist);
+        out.len = count;
+        out.full = count;
+        if task != Task::FullPose {
             // A reduced arm's candidates all honour its task; only those
             // that also reach the rest of the orientation solve the pose.
-            let (full, partial): (Vec<_>, Vec<_>) = solutions
-                .into_iter()
-                .partition(|s| s.orientation_error <= opts.orientation_tolerance);
-            solutions = full;
-            if solutions.is_empty() {
-                let mut nearest = partial;
-                nearest.sort_by(|a, b| a.orientation_error.total_cmp(&b.orientation_error));
-                unreachable = Some(Unreachable::Orientation {
-                    task,
-                    error: nearest[0].orientation_error,
-                    nearest,
-                });
+            // Stable partition: those first, in seed order.
+            let tol = opts.orientation_tolerance;
+            let mut full = 0;
+            for i in 0..count {
+                if items[i].orientation_error <= tol {
+                    items[full..=i].rotate_right(1);
+                    full += 1;
+                }
+            }
+            out.full = full;
+            if full == 0 {
+                sort_small(items, |s| s.orientation_error);
             }
         }
-        let residual = solutions
-            .first()
-            .map_or(closest, |s| s.position_error + s.orientation_error);
-        Some(IkResult {
-            solver: Solver::Analytic,
-            task,
-            solutions,
-            iterations: 0,
-            restarts: 0,
-            residual,
-            unreachable,
-        })
+        true
     }
 
     /// The numerical solver alone: damped least squares (Levenberg–

@@ -24,6 +24,8 @@ pub use assembly::{
 pub use catalog::{Catalog, JointSize};
 pub use dynamics::GRAVITY;
 pub use error::Error;
-pub use ik::{IkOptions, IkResult, IkSolution, Solver, Task, Unreachable};
+pub use ik::{
+    AnalyticSolution, AnalyticSolutions, IkOptions, IkResult, IkSolution, Solver, Task, Unreachable,
+};
 pub use jacobian::{Singularity, SingularityKind};
 pub use rpy::{rotation_from_rpy, rpy_from_rotation};

@@ -206,6 +206,15 @@ impl Decomposition {
         }
     }
 
+    /// How many leading joints the candidates of one arm configuration
+    /// share ([`Decomposition::solve`] gives them grouped by these).
+    pub(crate) fn arm_joints(&self) -> usize {
+        match self {
+            Decomposition::SphericalWrist(_) => 3,
+            Decomposition::Planar(_) => 1,
+        }
+    }
+
     /// The components of the pose the decomposition honours.
     pub(crate) fn task(&self) -> crate::ik::Task {
         match self {

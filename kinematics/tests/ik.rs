@@ -2,7 +2,8 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
-use kinematics::{Assembly, IkOptions, Solver, Task, Unreachable};
+use kinematics::{AnalyticSolutions, Assembly, IkOptions, Solver, Task, Unreachable};
+use nalgebra::UnitQuaternion;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -237,4 +238,61 @@ proptest::proptest! {
             proptest::prop_assert!(sol.orientation_error < 1e-9);
         }
     }
+}
+
+#[test]
+fn the_allocation_free_entry_point_gives_the_vec_api_answer() {
+    let opts = IkOptions::default();
+    // One buffer for every call: nothing of an earlier answer may leak.
+    let mut out = AnalyticSolutions::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(29);
+    for name in ["paper-6dof", "ref-4dof", "ref-5dof"] {
+        let arm = Assembly::builtin(name).unwrap();
+        for k in 0..400 {
+            let q = random_q(&arm, &mut rng);
+            let mut target = arm.fk(&q);
+            match k % 4 {
+                // Out of reach.
+                1 => target.translation.vector *= 10.0,
+                // An orientation a reduced arm cannot take.
+                2 => target.rotation *= UnitQuaternion::from_euler_angles(0.3, -0.2, 0.4),
+                _ => {}
+            }
+            let seed = random_q(&arm, &mut rng);
+            let res = arm.ik_analytic(&target, &seed, &opts).unwrap();
+            assert!(arm.ik_analytic_into(&target, &seed, &opts, &mut out));
+            assert_eq!(out.task(), res.task);
+            assert_eq!(out.to_result(), res);
+            let fixed: Vec<_> = out.solutions().iter().map(|s| s.to_solution()).collect();
+            assert_eq!(fixed, res.solutions, "{name} {q:?}");
+            match &res.unreachable {
+                Some(Unreachable::OutOfReach { by }) => {
+                    assert_eq!(out.out_of_reach_by(), Some(*by));
+                    assert!(out.solutions().is_empty() && out.nearest().is_empty());
+                }
+                Some(Unreachable::Orientation { nearest, .. }) => {
+                    let fixed: Vec<_> = out.nearest().iter().map(|s| s.to_solution()).collect();
+                    assert_eq!(&fixed, nearest);
+                }
+                Some(other) => panic!("analytic IK gave {other:?}"),
+                None => assert!(out.nearest().is_empty() && out.out_of_reach_by().is_none()),
+            }
+            assert_eq!(out.residual(), res.residual);
+            // The errors the check reports are those of a plain world-frame FK.
+            for s in out.solutions().iter().chain(out.nearest()) {
+                assert_eq!(s.joints().len(), arm.dof());
+                assert!(s.q[arm.dof()..].iter().all(|&v| v == 0.0));
+                let x = arm.fk(s.joints());
+                let pe = (x.translation.vector - target.translation.vector).norm();
+                let re = (target.rotation * x.rotation.inverse()).angle();
+                assert!((s.position_error - pe).abs() < 1e-12, "{pe} {s:?}");
+                assert!((s.orientation_error - re).abs() < 1e-9, "{re} {s:?}");
+            }
+        }
+    }
+    // No decomposition: false and an empty answer.
+    let seven = Assembly::builtin("ref-7dof").unwrap();
+    let target = seven.fk(&[0.1; 7]);
+    assert!(!seven.ik_analytic_into(&target, &[0.0; 7], &opts, &mut out));
+    assert!(out.solutions().is_empty());
 }
