@@ -431,12 +431,26 @@ impl<'a> FkCheck<'a> {
                 self.prev[i] = q[i];
             }
             self.valid = k;
+            // A also takes the next joint's fixed transform, so the rest
+            // of the chain starts with a bare turn.
+            if let Some(next) = chain.get(k) {
+                next.apply_offset(&r, &mut p);
+                next.apply_pre(&mut r);
+            }
             self.m = r.transpose() * self.trt;
             self.tl = r.transpose() * (self.tp - p);
         }
-        let mut r = Matrix3::identity();
-        let mut p = Vector3::zeros();
-        for i in k..q.len() {
+        let (mut r, mut p) = (Matrix3::identity(), Vector3::zeros());
+        if let Some(next) = chain.get(k) {
+            // The next joint's motion from the identity.
+            if next.prismatic {
+                p.z = q[k];
+            } else {
+                let (s, c) = crate::trig::sin_cos(q[k]);
+                r = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+            }
+        }
+        for i in k + 1..q.len() {
             step(&chain[i], &mut r, &mut p, q[i]);
         }
         p += r * self.asm.tool_t;
@@ -444,16 +458,30 @@ impl<'a> FkCheck<'a> {
     }
 }
 
-/// One joint of the chain: its fixed transform, then its motion.
+/// One joint of the chain: its fixed transform, then its motion. The
+/// same operations as the FK's, with a signed permutation and the turn
+/// fused: whole columns are moved instead of single entries.
 #[inline(always)]
 fn step(link: &crate::assembly::ChainJoint, r: &mut Matrix3<f64>, p: &mut Vector3<f64>, q: f64) {
     link.apply_offset(r, p);
-    link.apply_pre(r);
     if link.prismatic {
+        link.apply_pre(r);
         *p += r.column(2) * q;
-    } else {
-        crate::assembly::turn_z(r, q);
+        return;
     }
+    let (s, c) = crate::trig::sin_cos(q);
+    let [x, y, z] = match link.perm {
+        Some([(i0, s0), (i1, s1), (i2, s2)]) => {
+            [r.column(i0) * s0, r.column(i1) * s1, r.column(i2) * s2]
+        }
+        None => {
+            let m = *r * link.pre_r;
+            [m.column(0).into(), m.column(1).into(), m.column(2).into()]
+        }
+    };
+    r.set_column(0, &(x * c + y * s));
+    r.set_column(1, &(y * c - x * s));
+    r.set_column(2, &z);
 }
 
 /// SplitMix64: a tiny deterministic generator for restarts.
@@ -539,15 +567,23 @@ impl Assembly {
         // FK can share the frames of the arm joints.
         let mut fk = FkCheck::new(self, planes.arm_joints(), &tr, &tp);
         let mut count = 0;
+        // Candidates share their arm angles: an angle equal to the last
+        // candidate's folds the same.
+        let (mut last_c, mut last_q) = ([f64::NAN; MAX_JOINTS], [0.0; MAX_JOINTS]);
         for c in candidates.as_slice() {
             let mut q = [0.0; MAX_JOINTS];
             let mut finite = true;
             for i in 0..n {
                 let j = &self.joints()[i];
-                // `+ 0.0` turns −0 into 0 for the printed tables.
-                q[i] = fold(c[i], seed[i], j.lower, j.upper) + 0.0;
+                q[i] = if c[i].to_bits() == last_c[i].to_bits() {
+                    last_q[i]
+                } else {
+                    // `+ 0.0` turns −0 into 0 for the printed tables.
+                    fold(c[i], seed[i], j.lower, j.upper) + 0.0
+                };
                 finite &= q[i].is_finite();
             }
+            (last_c, last_q) = (*c, q);
             if !finite {
                 continue;
             }
