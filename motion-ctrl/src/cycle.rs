@@ -17,6 +17,7 @@ use proto::modbus::{
 };
 
 use crate::bus_load::BusLoad;
+use crate::interpolator::{Interpolator, JointLimits};
 
 /// Cycles without a TPDO1 after which a drive counts as lost, by default.
 ///
@@ -65,6 +66,8 @@ pub struct NodeInput {
 pub struct CycleInput {
     /// The master's setpoints as last written over Modbus.
     pub setpoints: Setpoints,
+    /// How long ago the master wrote them, µs; `None` if it never did.
+    pub setpoint_age_us: Option<u32>,
     /// Where the boot stands.
     pub boot: BootPhase,
     /// Nodes that answered the boot.
@@ -172,6 +175,10 @@ pub struct Cycle {
     nodes: [NodeState; MAX_JOINTS],
     /// Bus load window.
     load: BusLoad,
+    /// Turns the master's setpoints into one limited target per bus cycle.
+    interpolator: Interpolator,
+    /// Joint the interpolator's limit last started to act on.
+    limited_joint: Option<usize>,
 }
 
 impl Cycle {
@@ -194,7 +201,34 @@ impl Cycle {
             counter: 0,
             nodes: [NodeState::default(); MAX_JOINTS],
             load: BusLoad::new(period_us),
+            interpolator: Interpolator::new(
+                f64::from(period_us.max(1)) * 1e-6,
+                f64::from(period_us.max(1)) * 1e-6,
+                [JointLimits::default(); MAX_JOINTS],
+            ),
+            limited_joint: None,
         }
+    }
+
+    /// The same cycle, limiting each joint to `limits` and extrapolating the
+    /// master's setpoints by at most one master period of `master_period_us`.
+    pub fn with_limits(mut self, limits: [JointLimits; MAX_JOINTS], master_period_us: u32) -> Self {
+        self.interpolator = Interpolator::new(
+            f64::from(self.period_us) * 1e-6,
+            f64::from(master_period_us) * 1e-6,
+            limits,
+        );
+        self
+    }
+
+    /// Times the speed or acceleration limit started to act on a joint's setpoint.
+    pub fn limited_events(&self) -> u64 {
+        self.interpolator.limited_events()
+    }
+
+    /// The joint the limit last started to act on.
+    pub fn limited_joint(&self) -> Option<usize> {
+        self.limited_joint
     }
 
     /// The same cycle, counting a drive as lost after `cycles` cycles without a TPDO1.
@@ -308,7 +342,8 @@ impl Cycle {
             self.trip(FaultCode::MasterWatchdog, None);
         }
 
-        self.command_drives(sp, out);
+        let age_s = f64::from(input.setpoint_age_us.unwrap_or(0)) * 1e-6;
+        self.command_drives(sp, age_s, out);
         self.quick_stop_sent = self.tripped;
         self.publish(input, bus_ok, out);
     }
@@ -398,7 +433,7 @@ impl Cycle {
     }
 
     /// Chooses each drive's controlword and target.
-    fn command_drives(&mut self, sp: &Setpoints, out: &mut CycleOutput) {
+    fn command_drives(&mut self, sp: &Setpoints, age_s: f64, out: &mut CycleOutput) {
         let follow = sp.mode == 1 && !sp.command.has(CommandWord::HALT);
         for j in 0..MAX_JOINTS {
             out.send[j] = false;
@@ -442,9 +477,26 @@ impl Cycle {
                     // Entering Operation enabled: hold where the drive is, as the drive itself does.
                     n.hold_target = actual;
                     n.following = true;
+                    self.interpolator.reset(j, counts_to_rad(actual));
                 }
-                if follow && self.enable_latch && !self.tripped {
-                    n.hold_target = rad_to_counts(from_micro(sp.target[j]));
+                if self.tripped {
+                    // The drive quick-stops by itself; keep the last target.
+                } else if follow && self.enable_latch {
+                    let before = self.interpolator.limiting(j);
+                    let q = self.interpolator.step(
+                        j,
+                        from_micro(sp.target[j]),
+                        from_micro(sp.velocity_ff[j]),
+                        age_s,
+                    );
+                    if self.interpolator.limiting(j) && !before {
+                        self.limited_joint = Some(j);
+                    }
+                    n.hold_target = rad_to_counts(q);
+                } else {
+                    // Hold (mode 0, halt, enable cleared): come to rest from the
+                    // commanded speed at the acceleration limit, then stay.
+                    n.hold_target = rad_to_counts(self.interpolator.hold(j));
                 }
                 n.hold_target
             } else {
@@ -693,6 +745,13 @@ mod tests {
     #[test]
     fn mode_1_follows_the_master_and_mode_0_holds() {
         let mut r = Rig::new(1);
+        r.cycle = r.cycle.clone().with_limits(
+            [JointLimits {
+                max_speed: 1.0,
+                max_accel: 20.0,
+            }; MAX_JOINTS],
+            2000,
+        );
         r.enable();
         assert_eq!(
             r.drives[0].position, 1000,
@@ -700,8 +759,29 @@ mod tests {
         );
         r.input.setpoints.mode = 1;
         r.input.setpoints.target[0] = 100_000; // 0.1 rad
-        r.step();
-        assert_eq!(r.out.rpdo[0].target_position, rad_to_counts(0.1));
+                                               // The jump becomes a ramp within 1 rad/s: at most 2 mrad a cycle.
+        let max_step = rad_to_counts(1.0 * 0.002) + 1;
+        let mut prev = 1000;
+        let mut cycles = 0;
+        while r.out.rpdo[0].target_position != rad_to_counts(0.1) {
+            r.step();
+            let t = r.out.rpdo[0].target_position;
+            assert!(
+                (t - prev).abs() <= max_step,
+                "a step of {} counts",
+                t - prev
+            );
+            assert!(t <= rad_to_counts(0.1), "overshoot to {t}");
+            prev = t;
+            cycles += 1;
+            assert!(cycles < 500, "the ramp does not arrive");
+        }
+        assert!(
+            cycles > 50,
+            "0.1 rad at 1 rad/s takes over 0.1 s, not {cycles} cycles"
+        );
+        assert_eq!(r.cycle.limited_events(), 1);
+        assert_eq!(r.cycle.limited_joint(), Some(0));
         r.step();
         let fb = r.out.feedback.joints[0];
         assert!((fb.position - 100_000).abs() <= 12, "{}", fb.position);
@@ -714,6 +794,26 @@ mod tests {
             rad_to_counts(0.1),
             "hold keeps the last commanded"
         );
+    }
+
+    #[test]
+    fn a_setpoint_is_extrapolated_by_its_feed_forward_and_age() {
+        let mut r = Rig::new(1);
+        r.enable();
+        r.input.setpoints.mode = 1;
+        r.input.setpoints.target[0] = to_micro(counts_to_rad(1000));
+        r.input.setpoints.velocity_ff[0] = 100_000; // 0.1 rad/s
+        r.input.setpoint_age_us = Some(500);
+        r.step();
+        let want = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.0005);
+        assert!((r.out.rpdo[0].target_position - want).abs() <= 1);
+        // A setpoint that stopped coming is extrapolated one master period at most, then held.
+        r.input.setpoint_age_us = Some(10_000);
+        r.step();
+        r.step();
+        let held = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.002);
+        assert!((r.out.rpdo[0].target_position - held).abs() <= 1);
+        assert_eq!(r.cycle.limited_events(), 0);
     }
 
     #[test]

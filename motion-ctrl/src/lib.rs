@@ -3,8 +3,9 @@
 //! Bird's-eye view: the Modbus server writes the master's setpoints into the
 //! [`register_map::RegisterMap`]; the bus receiver collects the drives' PDOs,
 //! EMCYs and heartbeats into the [`process_image::ProcessImage`]; every bus
-//! cycle the [`sync_producer`] sends SYNC, runs the pure [`cycle::Cycle`]
-//! update and sends the RPDO1s and publishes the feedback block. The
+//! cycle the [`sync_producer`] thread sends SYNC, runs the pure [`cycle::Cycle`]
+//! update (which interpolates the setpoints with [`interpolator`]), sends the
+//! RPDO1s and publishes the feedback block. The
 //! [`boot::NetworkBoot`] task resets, identifies, configures and starts the
 //! drives, and restarts any that boot again.
 //!
@@ -16,6 +17,7 @@ pub mod bus_load;
 pub mod cycle;
 pub mod http;
 pub mod identity;
+pub mod interpolator;
 pub mod modbus_server;
 pub mod process_image;
 pub mod receiver;
@@ -26,6 +28,7 @@ pub mod timing;
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -97,6 +100,32 @@ pub struct Config {
         default_value_t = 2000
     )]
     pub boot_timeout_ms: u64,
+    /// The master's cycle, µs: setpoints are extrapolated by at most this much.
+    #[arg(
+        long = "master-cycle-us",
+        env = "MODARM_MASTER_CYCLE_US",
+        default_value_t = 2000
+    )]
+    pub master_cycle_us: u32,
+    /// Acceleration limit of each joint's setpoint, as a multiple of its speed
+    /// limit (1/s): 20 reaches full speed in 50 ms.
+    #[arg(
+        long = "accel-per-speed",
+        env = "MODARM_ACCEL_PER_SPEED",
+        default_value_t = 20.0
+    )]
+    pub accel_per_speed: f64,
+    /// How long before each bus deadline the cycle thread stops sleeping and spins, µs.
+    #[arg(long = "spin-us", env = "MODARM_CYCLE_SPIN_US", default_value_t = 200)]
+    pub spin_us: u32,
+    /// SCHED_FIFO priority (1–99) for the bus cycle thread, through `chrt`; 0 keeps the normal policy.
+    #[arg(
+        long = "rt-priority",
+        env = "MODARM_CYCLE_RT_PRIORITY",
+        default_value_t = 0,
+        value_parser = clap::value_parser!(u8).range(0..=99)
+    )]
+    pub rt_priority: u8,
 }
 
 impl Config {
@@ -111,6 +140,10 @@ impl Config {
             watchdog_cycles: 3,
             drive_lost_cycles: cycle::SILENT_CYCLES,
             boot_timeout_ms: 1000,
+            master_cycle_us: 2000,
+            accel_per_speed: 20.0,
+            spin_us: 200,
+            rt_priority: 0,
         }
     }
 }
@@ -161,6 +194,18 @@ pub enum Error {
         cycle_us: u32,
         /// What is wrong with it.
         why: String,
+    },
+    /// Another setting is out of range.
+    #[error("motion-ctrl: {what}")]
+    Config {
+        /// What is wrong and the flag that changes it.
+        what: String,
+    },
+    /// The bus cycle thread could not be started.
+    #[error("motion-ctrl cannot start the bus cycle thread: {source}; the host is out of threads or memory")]
+    Thread {
+        /// The OS error.
+        source: std::io::Error,
     },
     /// A server stopped with an I/O error.
     #[error("motion-ctrl {what} stopped: {source}")]
@@ -217,6 +262,30 @@ impl MotionCtrl {
             return Err(Error::Cycle {
                 cycle_us: config.cycle_us,
                 why: format!("is outside {MIN_CYCLE_US} to {MAX_CYCLE_US} µs"),
+            });
+        }
+        if !(MIN_CYCLE_US..=MAX_CYCLE_US).contains(&config.master_cycle_us) {
+            return Err(Error::Config {
+                what: format!(
+                    "a master cycle of {} µs is outside {MIN_CYCLE_US} to {MAX_CYCLE_US} µs; choose another with --master-cycle-us or MODARM_MASTER_CYCLE_US",
+                    config.master_cycle_us
+                ),
+            });
+        }
+        if !(config.accel_per_speed.is_finite() && config.accel_per_speed > 0.0) {
+            return Err(Error::Config {
+                what: format!(
+                    "an acceleration limit of {} × the speed limit is not a positive number; choose another with --accel-per-speed or MODARM_ACCEL_PER_SPEED",
+                    config.accel_per_speed
+                ),
+            });
+        }
+        if config.spin_us >= config.cycle_us {
+            return Err(Error::Config {
+                what: format!(
+                    "a spin of {} µs does not fit in the bus cycle of {} µs; choose a shorter one with --spin-us or MODARM_CYCLE_SPIN_US",
+                    config.spin_us, config.cycle_us
+                ),
             });
         }
         let load = cycle_bits(assembly.dof(), config.cycle_us) / f64::from(config.cycle_us);
@@ -315,15 +384,28 @@ impl MotionCtrl {
             image.clone(),
             stop_tx.subscribe(),
         ));
+        let mut limits = [interpolator::JointLimits::default(); proto::modbus::MAX_JOINTS];
+        for (l, j) in limits.iter_mut().zip(assembly.joints()) {
+            *l = interpolator::JointLimits {
+                max_speed: j.max_speed,
+                max_accel: j.max_speed * config.accel_per_speed,
+            };
+        }
         let cycle = cycle::Cycle::new(dof, config.cycle_us, config.watchdog_cycles)
-            .with_drive_lost_cycles(config.drive_lost_cycles);
-        tasks.spawn(sync_producer::run(
-            bus.clone(),
-            image.clone(),
+            .with_drive_lost_cycles(config.drive_lost_cycles)
+            .with_limits(limits, config.master_cycle_us);
+        let cycle_stop = Arc::new(AtomicBool::new(false));
+        let cycle_done = sync_producer::SyncProducer {
+            bus: bus.clone(),
+            image: image.clone(),
             cycle,
             period,
-            stop_tx.subscribe(),
-        ));
+            spin: Duration::from_micros(u64::from(config.spin_us)),
+            rt_priority: config.rt_priority,
+        }
+        .spawn(cycle_stop.clone())
+        .map_err(|source| Error::Thread { source })?;
+        tasks.spawn(sync_producer::report(image.clone(), stop_tx.subscribe()));
         let boot = boot::NetworkBoot {
             bus: bus.clone(),
             image: image.clone(),
@@ -351,6 +433,9 @@ impl MotionCtrl {
         shutdown.await;
         tracing::info!("motion-ctrl shutting down");
         let _ = stop_tx.send(());
+        cycle_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        // The cycle thread sends its last frames through the runtime's sockets: wait for it first.
+        let _ = cycle_done.await;
         while tasks.join_next().await.is_some() {}
         let modbus_result = modbus_task.await;
         let http_result = http_task.await;
@@ -425,6 +510,18 @@ mod tests {
         c.cycle_us = 100;
         let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
         assert!(e.contains("--cycle-us"), "{e}");
+        let mut c = Config::for_test("udp://239.255.74.37:47137", "paper-6dof");
+        c.spin_us = 2000;
+        let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
+        assert!(e.contains("--spin-us"), "{e}");
+        let mut c = Config::for_test("udp://239.255.74.37:47137", "paper-6dof");
+        c.accel_per_speed = f64::NAN;
+        let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
+        assert!(e.contains("--accel-per-speed"), "{e}");
+        let mut c = Config::for_test("udp://239.255.74.37:47137", "paper-6dof");
+        c.master_cycle_us = 0;
+        let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
+        assert!(e.contains("--master-cycle-us"), "{e}");
         let c = Config::for_test("udp://239.255.74.37:47137", "no-such-arm");
         let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
         assert!(e.contains("--assembly"), "{e}");

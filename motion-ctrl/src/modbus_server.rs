@@ -4,7 +4,7 @@ use std::future::{ready, Ready};
 use std::net::SocketAddr;
 use std::sync::Arc;
 
-use proto::modbus::MapError;
+use proto::modbus::{setpoint, MapError};
 use tokio::net::TcpListener;
 use tokio::sync::{broadcast, OwnedSemaphorePermit, Semaphore};
 use tokio_modbus::server::tcp::{accept_tcp_connection, Server};
@@ -29,6 +29,20 @@ fn exception(e: MapError) -> ExceptionCode {
     match e {
         MapError::IllegalAddress => ExceptionCode::IllegalDataAddress,
         MapError::IllegalValue => ExceptionCode::IllegalDataValue,
+    }
+}
+
+/// Whether a request writes the sequence register, which the master writes once per master cycle.
+fn writes_sequence(req: &Request<'_>) -> bool {
+    let covers = |start: u16, len: usize| {
+        let seq = usize::from(setpoint::SEQUENCE);
+        usize::from(start) <= seq && seq < usize::from(start) + len
+    };
+    match req {
+        Request::WriteSingleRegister(a, _) => covers(*a, 1),
+        Request::WriteMultipleRegisters(a, vs) => covers(*a, vs.len()),
+        Request::ReadWriteMultipleRegisters(_, _, a, vs) => covers(*a, vs.len()),
+        _ => false,
     }
 }
 
@@ -57,6 +71,10 @@ impl MapService {
                 return Err(ExceptionCode::IllegalFunction);
             }
         };
+        if r.is_ok() && writes_sequence(&req) {
+            // Stamped under the map's lock, so the cycle reads a setpoint and its time together.
+            self.image.stamp_setpoints(std::time::Instant::now());
+        }
         drop(map);
         r.map_err(|e| {
             tracing::warn!(peer = %self.peer, request = ?req, "refused a modbus request: {e}");

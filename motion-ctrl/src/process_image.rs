@@ -2,11 +2,14 @@
 //!
 //! Each part has one writer: the Modbus server writes the setpoints, the bus
 //! receiver the node images, the boot task the boot image, the cycle the
-//! feedback, the timing and the summary. Locks are held for copies only.
+//! feedback, the timing and the summary. Locks are held for copies only, and
+//! the cycle thread never waits on one: it tries a lock for a few
+//! microseconds and, if a task holds it, goes on with the previous cycle's
+//! values (counted in `cycle_contended`). Timing and counters are atomics.
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
-use std::time::Instant;
+use std::sync::{Mutex, MutexGuard, TryLockError};
+use std::time::{Duration, Instant};
 
 use proto::canopen::{NmtState, Tpdo1, Tpdo2};
 use proto::modbus::{FaultCode, MAX_JOINTS};
@@ -73,6 +76,10 @@ pub struct CycleSummary {
     pub enabled: bool,
     /// Bus load over the window, fraction of capacity.
     pub bus_load: f64,
+    /// Times the interpolator's speed or acceleration limit started to act on a joint.
+    pub limited_events: u64,
+    /// The joint the limit acted on last.
+    pub limited_joint: Option<usize>,
 }
 
 /// Counters exposed at /metrics.
@@ -92,6 +99,8 @@ pub struct Counters {
     pub send_errors: AtomicU64,
     /// Boot-ups seen.
     pub boot_ups: AtomicU64,
+    /// Cycle-thread accesses that found a lock held and used the previous cycle's values.
+    pub cycle_contended: AtomicU64,
 }
 
 impl Counters {
@@ -106,16 +115,21 @@ impl Counters {
 pub struct ProcessImage {
     /// Joints of the expected assembly.
     pub dof: usize,
+    /// The monotonic origin of `setpoints_at_ns`.
+    pub origin: Instant,
     /// The Modbus register map.
     pub registers: Mutex<RegisterMap>,
+    /// When the master last wrote its sequence register, ns after `origin` plus
+    /// one (0: never); stored while `registers` is held, so the pair is consistent.
+    pub setpoints_at_ns: AtomicU64,
     /// Per node, from the bus receiver.
     pub nodes: Mutex<[NodeImage; MAX_JOINTS]>,
     /// From the boot task.
     pub boot: Mutex<BootImage>,
     /// Bits of the frames seen since the cycle last took them.
     pub bus_bits: AtomicU64,
-    /// Cycle timing statistics.
-    pub timing: Mutex<CycleTiming>,
+    /// Cycle timing statistics, written by the cycle thread only.
+    pub timing: CycleTiming,
     /// The cycle's last conclusions.
     pub summary: Mutex<CycleSummary>,
     /// Counters.
@@ -127,44 +141,118 @@ impl ProcessImage {
     pub fn new(dof: usize, timing: CycleTiming) -> Self {
         Self {
             dof,
+            origin: Instant::now(),
             registers: Mutex::new(RegisterMap::new()),
+            setpoints_at_ns: AtomicU64::new(0),
             nodes: Mutex::new([NodeImage::default(); MAX_JOINTS]),
             boot: Mutex::new(BootImage::default()),
             bus_bits: AtomicU64::new(0),
-            timing: Mutex::new(timing),
+            timing,
             summary: Mutex::new(CycleSummary::default()),
             counters: Counters::default(),
         }
     }
 
-    /// Takes the cycle's inputs: the setpoints and what arrived since the last cycle.
+    /// Records that the master wrote its sequence register now; call with `registers` held.
+    pub fn stamp_setpoints(&self, now: Instant) {
+        let ns = now.saturating_duration_since(self.origin).as_nanos();
+        self.setpoints_at_ns.store(
+            (ns.min(u128::from(u64::MAX - 1)) + 1) as u64,
+            Ordering::Relaxed,
+        );
+    }
+
+    /// Takes the cycle's inputs: the setpoints, their age at `now`, and what
+    /// arrived since the last cycle. Never waits for a lock: where one is held,
+    /// `input` keeps the previous cycle's values, aged by one period.
     pub fn take_input(&self, now: Instant, input: &mut CycleInput) {
-        input.setpoints = lock(&self.registers).setpoints();
-        {
-            let boot = lock(&self.boot);
-            input.boot = boot.phase;
-            input.joints_found = boot.joints_found;
-            for j in 0..MAX_JOINTS {
-                input.nodes[j].started = boot.started[j];
-                input.nodes[j].boot_count = boot.boot_count[j];
-                input.nodes[j].rated_torque_mnm = boot.rated_torque_mnm[j];
-            }
-        }
-        {
-            let mut nodes = lock(&self.nodes);
-            for (n, i) in nodes.iter_mut().zip(input.nodes.iter_mut()) {
-                i.tpdo1 = n.tpdo1.take();
-                i.tpdo2 = n.tpdo2.take();
-                i.emcy = n.emcy.take();
-                i.heartbeat_age_ms = n.last_heartbeat.map(|t| {
-                    now.saturating_duration_since(t)
-                        .as_millis()
+        let period_ms = self.timing.period().as_millis() as u32;
+        match try_lock_briefly(&self.registers) {
+            Some(r) => {
+                input.setpoints = r.setpoints();
+                let at = self.setpoints_at_ns.load(Ordering::Relaxed);
+                input.setpoint_age_us = (at != 0).then(|| {
+                    let at = self.origin + Duration::from_nanos(at - 1);
+                    now.saturating_duration_since(at)
+                        .as_micros()
                         .min(u128::from(u32::MAX)) as u32
                 });
+            }
+            None => {
+                self.contended();
+                let period_us = self.timing.period().as_micros() as u32;
+                input.setpoint_age_us = input.setpoint_age_us.map(|a| a.saturating_add(period_us));
+            }
+        }
+        match try_lock_briefly(&self.boot) {
+            Some(boot) => {
+                input.boot = boot.phase;
+                input.joints_found = boot.joints_found;
+                for j in 0..MAX_JOINTS {
+                    input.nodes[j].started = boot.started[j];
+                    input.nodes[j].boot_count = boot.boot_count[j];
+                    input.nodes[j].rated_torque_mnm = boot.rated_torque_mnm[j];
+                }
+            }
+            None => self.contended(),
+        }
+        match try_lock_briefly(&self.nodes) {
+            Some(mut nodes) => {
+                for (n, i) in nodes.iter_mut().zip(input.nodes.iter_mut()) {
+                    i.tpdo1 = n.tpdo1.take();
+                    i.tpdo2 = n.tpdo2.take();
+                    i.emcy = n.emcy.take();
+                    i.heartbeat_age_ms = n.last_heartbeat.map(|t| {
+                        now.saturating_duration_since(t)
+                            .as_millis()
+                            .min(u128::from(u32::MAX)) as u32
+                    });
+                }
+            }
+            None => {
+                // The PDOs stay in the image for the next cycle; this one sees none.
+                self.contended();
+                for i in input.nodes.iter_mut() {
+                    i.tpdo1 = None;
+                    i.tpdo2 = None;
+                    i.emcy = None;
+                    i.heartbeat_age_ms = i.heartbeat_age_ms.map(|a| a.saturating_add(period_ms));
+                }
             }
         }
         input.bus_bits = self.bus_bits.swap(0, Ordering::Relaxed);
     }
+
+    /// Publishes the cycle's feedback block and summary; where a lock is held,
+    /// that part waits for the next cycle.
+    pub fn publish(&self, feedback: &proto::modbus::Feedback, summary: CycleSummary) {
+        match try_lock_briefly(&self.registers) {
+            Some(mut r) => r.set_feedback(feedback),
+            None => self.contended(),
+        }
+        match try_lock_briefly(&self.summary) {
+            Some(mut s) => *s = summary,
+            None => self.contended(),
+        }
+    }
+
+    fn contended(&self) {
+        Counters::bump(&self.counters.cycle_contended);
+    }
+}
+
+/// Tries a lock for a few microseconds: every holder only copies a few hundred
+/// bytes, so a lock still held after that belongs to a preempted task, and the
+/// cycle must not wait for it. Goes on with the data if a panic poisoned it.
+pub fn try_lock_briefly<T>(m: &Mutex<T>) -> Option<MutexGuard<'_, T>> {
+    for _ in 0..200 {
+        match m.try_lock() {
+            Ok(g) => return Some(g),
+            Err(TryLockError::Poisoned(e)) => return Some(e.into_inner()),
+            Err(TryLockError::WouldBlock) => std::hint::spin_loop(),
+        }
+    }
+    None
 }
 
 /// Locks a mutex, going on with the data if a panicking task poisoned it:

@@ -1,85 +1,181 @@
-//! Cycle timing: deadline-miss accounting and the period-jitter histogram of the SYNC producer.
+//! Cycle timing: deadline-miss accounting, the period-jitter and lateness histograms of the SYNC producer.
+//!
+//! The cycle thread is the only writer and the metrics handler the reader, so
+//! every field is an atomic: the thread never waits for a reader and a reader
+//! never stops the cycle. A reader may see one cycle's fields half updated,
+//! which is harmless for statistics.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-/// Upper bounds of the jitter histogram buckets, in microseconds.
-pub const JITTER_BUCKETS_US: [u64; 10] = [10, 25, 50, 100, 200, 500, 1000, 2000, 5000, 10000];
+/// Upper bounds of the Prometheus jitter histogram buckets, in microseconds.
+pub const JITTER_BUCKETS_US: [u64; 14] = [
+    5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 1000, 2000, 5000,
+];
 
-/// Timing statistics of a fixed-period loop driven from a monotonic clock.
-#[derive(Debug, Clone)]
-pub struct CycleTiming {
-    /// The nominal period.
-    period: Duration,
-    /// When the previous cycle started, to measure the period actually achieved.
-    previous_start: Option<Duration>,
-    /// Cycles run.
-    pub cycles: u64,
-    /// Cycles that started more than one period after their deadline (or were skipped).
-    pub deadline_misses: u64,
-    /// Count per bucket of |actual period − nominal period| (not cumulative).
-    pub jitter_counts: [u64; JITTER_BUCKETS_US.len()],
-    /// Jitter samples over the last bucket.
-    pub jitter_overflow: u64,
-    /// Sum of all jitter samples, seconds.
-    pub jitter_sum: f64,
-    /// Largest lateness seen against a deadline.
-    pub max_lateness: Duration,
+/// Resolution-1 µs bins kept for the percentiles: 0 ..= `FINE_BINS - 1` µs, and one overflow bin.
+pub const FINE_BINS: usize = 5001;
+
+/// A histogram of durations in whole microseconds (rounded up), 0 to 5 ms, and an overflow count.
+#[derive(Debug)]
+pub struct MicrosHistogram {
+    /// Samples per microsecond: bin `i` holds samples in (i − 1, i] µs.
+    bins: Box<[AtomicU64]>,
+    /// Samples over the last bin.
+    overflow: AtomicU64,
+    /// Sum of all samples, ns.
+    sum_ns: AtomicU64,
+    /// Largest sample, ns.
+    max_ns: AtomicU64,
 }
 
-impl CycleTiming {
-    /// Statistics for a loop of `period`.
-    pub fn new(period: Duration) -> Self {
+impl Default for MicrosHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl MicrosHistogram {
+    /// An empty histogram.
+    pub fn new() -> Self {
         Self {
-            period,
-            previous_start: None,
-            cycles: 0,
-            deadline_misses: 0,
-            jitter_counts: [0; JITTER_BUCKETS_US.len()],
-            jitter_overflow: 0,
-            jitter_sum: 0.0,
-            max_lateness: Duration::ZERO,
+            bins: (0..FINE_BINS).map(|_| AtomicU64::new(0)).collect(),
+            overflow: AtomicU64::new(0),
+            sum_ns: AtomicU64::new(0),
+            max_ns: AtomicU64::new(0),
         }
     }
 
-    /// Records a cycle that was due at `deadline` and started at `start` (both
-    /// measured from the same monotonic origin). Returns how many whole periods
-    /// the loop is behind, so the caller can skip them rather than burst.
-    pub fn record(&mut self, deadline: Duration, start: Duration) -> u32 {
-        self.cycles += 1;
-        let late = start.saturating_sub(deadline);
-        self.max_lateness = self.max_lateness.max(late);
-        let behind = (late.as_nanos() / self.period.as_nanos().max(1)) as u32;
-        if late > self.period {
-            self.deadline_misses += u64::from(behind);
+    /// Records one sample; does not allocate or block.
+    pub fn record(&self, d: Duration) {
+        let ns = d.as_nanos().min(u128::from(u64::MAX)) as u64;
+        let us = ns.div_ceil(1000);
+        match self.bins.get(us as usize) {
+            Some(b) => b.fetch_add(1, Ordering::Relaxed),
+            None => self.overflow.fetch_add(1, Ordering::Relaxed),
+        };
+        self.sum_ns.fetch_add(ns, Ordering::Relaxed);
+        self.max_ns.fetch_max(ns, Ordering::Relaxed);
+    }
+
+    /// Samples recorded.
+    pub fn count(&self) -> u64 {
+        self.bins
+            .iter()
+            .map(|b| b.load(Ordering::Relaxed))
+            .sum::<u64>()
+            + self.overflow.load(Ordering::Relaxed)
+    }
+
+    /// Sum of the samples, seconds.
+    pub fn sum_seconds(&self) -> f64 {
+        self.sum_ns.load(Ordering::Relaxed) as f64 * 1e-9
+    }
+
+    /// Largest sample.
+    pub fn max(&self) -> Duration {
+        Duration::from_nanos(self.max_ns.load(Ordering::Relaxed))
+    }
+
+    /// The smallest whole number of µs that at least fraction `q` of the samples
+    /// do not exceed; `None` without samples, or when it lies in the overflow.
+    pub fn quantile_us(&self, q: f64) -> Option<u64> {
+        let count = self.count();
+        if count == 0 {
+            return None;
         }
-        if let Some(prev) = self.previous_start {
-            let actual = start.saturating_sub(prev);
-            let jitter = actual.abs_diff(self.period);
-            self.jitter_sum += jitter.as_secs_f64();
-            let us = jitter.as_micros() as u64;
-            match JITTER_BUCKETS_US.iter().position(|b| us <= *b) {
-                Some(i) => self.jitter_counts[i] += 1,
-                None => self.jitter_overflow += 1,
+        let want = ((q.clamp(0.0, 1.0) * count as f64).ceil() as u64).max(1);
+        let mut acc = 0;
+        for (us, b) in self.bins.iter().enumerate() {
+            acc += b.load(Ordering::Relaxed);
+            if acc >= want {
+                return Some(us as u64);
             }
         }
-        self.previous_start = Some(start);
-        behind
+        None
     }
 
     /// Cumulative buckets (upper bound in seconds, samples ≤ bound) for the exposition format.
     pub fn cumulative_buckets(&self) -> [(f64, u64); JITTER_BUCKETS_US.len()] {
         let mut out = [(0.0, 0); JITTER_BUCKETS_US.len()];
         let mut acc = 0;
-        for (i, b) in JITTER_BUCKETS_US.iter().enumerate() {
-            acc += self.jitter_counts[i];
-            out[i] = (*b as f64 * 1e-6, acc);
+        let mut next = 0;
+        for (i, bound) in JITTER_BUCKETS_US.iter().enumerate() {
+            let end = (*bound as usize + 1).min(FINE_BINS);
+            while next < end {
+                acc += self.bins[next].load(Ordering::Relaxed);
+                next += 1;
+            }
+            out[i] = (*bound as f64 * 1e-6, acc);
         }
         out
     }
+}
 
-    /// Jitter samples recorded (one per cycle after the first).
-    pub fn jitter_samples(&self) -> u64 {
-        self.jitter_counts.iter().sum::<u64>() + self.jitter_overflow
+/// Timing statistics of a fixed-period loop driven from a monotonic clock.
+#[derive(Debug)]
+pub struct CycleTiming {
+    /// The nominal period, ns.
+    period_ns: u64,
+    /// When the previous cycle started (ns from the loop's origin, +1 so that 0 means none yet).
+    previous_start: AtomicU64,
+    /// Cycles run.
+    pub cycles: AtomicU64,
+    /// Cycles that started more than half a period after their deadline, and periods skipped.
+    pub deadline_misses: AtomicU64,
+    /// |actual period − nominal period| of each cycle after the first.
+    pub jitter: MicrosHistogram,
+    /// How late each cycle started against its deadline.
+    pub lateness: MicrosHistogram,
+}
+
+impl CycleTiming {
+    /// Statistics for a loop of `period`.
+    pub fn new(period: Duration) -> Self {
+        Self {
+            period_ns: period.as_nanos().clamp(1, u128::from(u64::MAX)) as u64,
+            previous_start: AtomicU64::new(0),
+            cycles: AtomicU64::new(0),
+            deadline_misses: AtomicU64::new(0),
+            jitter: MicrosHistogram::new(),
+            lateness: MicrosHistogram::new(),
+        }
+    }
+
+    /// The nominal period.
+    pub fn period(&self) -> Duration {
+        Duration::from_nanos(self.period_ns)
+    }
+
+    /// Records a cycle that was due at `deadline` and started at `start` (both
+    /// measured from the same monotonic origin). Returns how many whole periods
+    /// the loop is behind, so the caller can skip them rather than burst.
+    ///
+    /// A cycle that starts more than half a period late is a missed deadline
+    /// (the definition); every whole period skipped is one more.
+    pub fn record(&self, deadline: Duration, start: Duration) -> u32 {
+        self.cycles.fetch_add(1, Ordering::Relaxed);
+        let late = start.saturating_sub(deadline);
+        self.lateness.record(late);
+        let late_ns = late.as_nanos().min(u128::from(u64::MAX)) as u64;
+        let behind = (late_ns / self.period_ns).min(u64::from(u32::MAX)) as u32;
+        if late_ns > self.period_ns / 2 {
+            self.deadline_misses
+                .fetch_add(u64::from(behind.max(1)), Ordering::Relaxed);
+        }
+        let start_ns = start.as_nanos().min(u128::from(u64::MAX - 1)) as u64;
+        let prev = self.previous_start.swap(start_ns + 1, Ordering::Relaxed);
+        if prev != 0 {
+            let actual = start_ns.saturating_sub(prev - 1);
+            self.jitter
+                .record(Duration::from_nanos(actual.abs_diff(self.period_ns)));
+        }
+        behind
+    }
+
+    /// Deadline misses so far.
+    pub fn misses(&self) -> u64 {
+        self.deadline_misses.load(Ordering::Relaxed)
     }
 }
 
@@ -93,27 +189,68 @@ mod tests {
 
     #[test]
     fn on_time_cycles_are_no_misses() {
-        let mut t = CycleTiming::new(us(2000));
+        let t = CycleTiming::new(us(2000));
         for k in 0..10 {
             assert_eq!(t.record(us(2000 * k), us(2000 * k + 30)), 0);
         }
-        assert_eq!(t.deadline_misses, 0);
-        assert_eq!(t.jitter_samples(), 9);
-        assert_eq!(t.jitter_counts[0], 9);
+        assert_eq!(t.misses(), 0);
+        assert_eq!(t.jitter.count(), 9);
+        assert_eq!(t.jitter.quantile_us(1.0), Some(0));
+        assert_eq!(t.lateness.quantile_us(0.5), Some(30));
+        assert_eq!(t.cumulative_buckets_total(), 9);
+    }
+
+    impl CycleTiming {
+        fn cumulative_buckets_total(&self) -> u64 {
+            self.jitter.cumulative_buckets().last().unwrap().1
+        }
     }
 
     #[test]
-    fn a_cycle_more_than_a_period_late_is_a_miss() {
-        let mut t = CycleTiming::new(us(2000));
+    fn a_cycle_more_than_half_a_period_late_is_a_miss() {
+        let t = CycleTiming::new(us(2000));
         t.record(us(0), us(0));
-        // 1.9 ms late: late but not a miss.
-        assert_eq!(t.record(us(2000), us(3900)), 0);
-        assert_eq!(t.deadline_misses, 0);
-        // 4.5 ms late: two whole periods behind, two misses.
-        assert_eq!(t.record(us(4000), us(8500)), 2);
-        assert_eq!(t.deadline_misses, 2);
-        assert_eq!(t.max_lateness, us(4500));
-        let b = t.cumulative_buckets();
-        assert_eq!(b.last().unwrap().1 + t.jitter_overflow, 2);
+        // 0.9 ms late: late but not a miss.
+        assert_eq!(t.record(us(2000), us(2900)), 0);
+        assert_eq!(t.misses(), 0);
+        // 1.1 ms late: a miss, no period lost.
+        assert_eq!(t.record(us(4000), us(5100)), 0);
+        assert_eq!(t.misses(), 1);
+        // 4.5 ms late: two whole periods behind, two more misses.
+        assert_eq!(t.record(us(6000), us(10_500)), 2);
+        assert_eq!(t.misses(), 3);
+        assert_eq!(t.lateness.max(), us(4500));
+        // Periods 2900, 2200, 5400 µs: jitter 900, 200, 3400 µs.
+        assert_eq!(t.jitter.quantile_us(0.34), Some(900));
+        assert_eq!(t.jitter.quantile_us(0.33), Some(200));
+        assert_eq!(t.jitter.max(), us(3400));
+        let b = t.jitter.cumulative_buckets();
+        let at = |bound_us: u64| {
+            b.iter()
+                .find(|(le, _)| (*le - bound_us as f64 * 1e-6).abs() < 1e-12)
+                .unwrap()
+                .1
+        };
+        assert_eq!(
+            (at(100), at(200), at(1000), at(2000), at(5000)),
+            (0, 1, 2, 2, 3)
+        );
+        assert!((t.jitter.sum_seconds() - 4.5e-3).abs() < 1e-9);
+    }
+
+    #[test]
+    fn quantiles_round_up_to_the_microsecond_and_overflow_is_unknown() {
+        let h = MicrosHistogram::new();
+        assert_eq!(h.quantile_us(0.5), None);
+        for ns in [1, 999, 1000, 1001] {
+            h.record(Duration::from_nanos(ns));
+        }
+        assert_eq!(h.quantile_us(0.5), Some(1));
+        assert_eq!(h.quantile_us(1.0), Some(2));
+        h.record(Duration::from_millis(50));
+        h.record(Duration::from_millis(60));
+        assert_eq!(h.count(), 6);
+        assert_eq!(h.quantile_us(0.999), None, "lies in the overflow");
+        assert_eq!(h.max(), Duration::from_millis(60));
     }
 }

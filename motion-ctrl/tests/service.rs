@@ -53,6 +53,20 @@ async fn boot_reaches_bus_ok_and_reports_it() {
     assert!(text.contains("modarm_motion_ctrl_cycles_total"), "{text}");
     assert!(text.contains("modarm_motion_ctrl_deadline_misses_total"));
     assert!(text.contains("modarm_motion_ctrl_period_jitter_seconds_bucket"));
+    // The quantiles are there (their values depend on the machine: no timing asserts).
+    let value = |name: &str| -> f64 {
+        let line = text
+            .lines()
+            .find(|l| l.starts_with(&format!("{name} ")))
+            .unwrap_or_else(|| panic!("{name} missing in {text}"));
+        line.split(' ').nth(1).unwrap().parse().unwrap()
+    };
+    for q in ["p50", "p99", "p999"] {
+        value(&format!("modarm_motion_ctrl_period_jitter_{q}_seconds"));
+        value(&format!("modarm_motion_ctrl_lateness_{q}_seconds"));
+    }
+    assert!(value("modarm_motion_ctrl_cycles_total") > 10.0);
+    assert_eq!(value("modarm_motion_ctrl_setpoint_limited_total"), 0.0);
     mc.stop().await;
 }
 

@@ -1,0 +1,352 @@
+//! Setpoint interpolation: the master's position and velocity feed-forward, sampled at its own rate and phase, turned into one target per bus cycle within each joint's speed and acceleration limits.
+//!
+//! The master writes a target position and a velocity feed-forward every
+//! master cycle, out of phase with the bus. Each bus cycle the target is
+//! extrapolated by the feed-forward over the setpoint's age, never by more
+//! than one master period, so a late or missing setpoint holds rather than
+//! runs away. The result then passes a speed and acceleration limit that
+//! plans its braking, so a jump in the master's target becomes a ramp that
+//! arrives without overshoot; each time the limit starts to act it is counted.
+//! This is safety in depth: the drives limit again.
+//!
+//! Pure: no I/O, no clock, no allocation.
+
+use proto::modbus::MAX_JOINTS;
+
+/// Tolerance below which the limited output counts as on the target, rad: rounding only.
+const ON_TARGET_RAD: f64 = 1e-9;
+
+/// The limits of one joint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointLimits {
+    /// Speed limit, rad/s (the assembly's `max_speed`).
+    pub max_speed: f64,
+    /// Acceleration limit, rad/s².
+    pub max_accel: f64,
+}
+
+impl Default for JointLimits {
+    fn default() -> Self {
+        // Generous but finite, for tests that do not care about limits.
+        Self {
+            max_speed: 10.0,
+            max_accel: 1000.0,
+        }
+    }
+}
+
+/// One joint's commanded motion.
+#[derive(Debug, Clone, Copy, Default)]
+struct Track {
+    /// Position commanded last cycle, rad.
+    position: f64,
+    /// Velocity of the commanded position over the last cycle, rad/s.
+    velocity: f64,
+    /// The limit acted last cycle, so that a ramp is counted once, not every cycle.
+    limiting: bool,
+}
+
+/// The interpolator of every joint of the bus.
+#[derive(Debug, Clone)]
+pub struct Interpolator {
+    /// Bus cycle, s.
+    dt: f64,
+    /// Longest extrapolation, s: one master period.
+    horizon: f64,
+    /// Per joint limits.
+    limits: [JointLimits; MAX_JOINTS],
+    /// Per joint commanded motion.
+    tracks: [Track; MAX_JOINTS],
+    /// Times the limit started to act on a joint (a jump became a ramp).
+    limited_events: u64,
+}
+
+impl Interpolator {
+    /// An interpolator for a bus cycle of `bus_period_s` and a master cycle of `master_period_s`.
+    pub fn new(bus_period_s: f64, master_period_s: f64, limits: [JointLimits; MAX_JOINTS]) -> Self {
+        Self {
+            dt: bus_period_s.max(1e-6),
+            horizon: master_period_s.max(0.0),
+            limits,
+            tracks: [Track::default(); MAX_JOINTS],
+            limited_events: 0,
+        }
+    }
+
+    /// Starts joint `j` at rest at `position` (on enabling, or whenever the master does not lead).
+    pub fn reset(&mut self, j: usize, position: f64) {
+        if let Some(t) = self.tracks.get_mut(j) {
+            *t = Track {
+                position,
+                ..Track::default()
+            };
+        }
+    }
+
+    /// Position commanded last for joint `j`, rad.
+    pub fn position(&self, j: usize) -> f64 {
+        self.tracks.get(j).map_or(0.0, |t| t.position)
+    }
+
+    /// Velocity commanded last for joint `j`, rad/s.
+    pub fn velocity(&self, j: usize) -> f64 {
+        self.tracks.get(j).map_or(0.0, |t| t.velocity)
+    }
+
+    /// Times a limit started to act on a joint since start.
+    pub fn limited_events(&self) -> u64 {
+        self.limited_events
+    }
+
+    /// Whether the limit is acting on joint `j` now.
+    pub fn limiting(&self, j: usize) -> bool {
+        self.tracks.get(j).is_some_and(|t| t.limiting)
+    }
+
+    /// One bus cycle of joint `j` without the master leading (hold, halt): comes
+    /// to rest from the commanded speed at the acceleration limit, then stays.
+    pub fn hold(&mut self, j: usize) -> f64 {
+        let (Some(track), Some(lim)) = (self.tracks.get_mut(j), self.limits.get(j)) else {
+            return 0.0;
+        };
+        let step = lim.max_accel.max(1e-9) * self.dt;
+        let v = track.velocity - track.velocity.clamp(-step, step);
+        *track = Track {
+            position: track.position + v * self.dt,
+            velocity: v,
+            limiting: false,
+        };
+        track.position
+    }
+
+    /// One bus cycle of joint `j`: the master's `target` (rad) and `feed_forward`
+    /// (rad/s), written `age_s` seconds ago. Returns the position to command, rad.
+    pub fn step(&mut self, j: usize, target: f64, feed_forward: f64, age_s: f64) -> f64 {
+        let (Some(track), Some(lim)) = (self.tracks.get_mut(j), self.limits.get(j)) else {
+            return target;
+        };
+        let (dt, vmax, amax) = (self.dt, lim.max_speed.max(0.0), lim.max_accel.max(1e-9));
+        // A non-finite setpoint holds where the joint is.
+        if !target.is_finite() || !feed_forward.is_finite() {
+            track.velocity = 0.0;
+            return track.position;
+        }
+        let feed_forward = feed_forward.clamp(-vmax, vmax);
+        let age = age_s.clamp(0.0, self.horizon);
+        let goal = target + feed_forward * age;
+        // Past the horizon the goal stands still.
+        let v_goal = if age_s < self.horizon {
+            feed_forward
+        } else {
+            0.0
+        };
+
+        let e = goal - track.position;
+        let exact = e / dt;
+        let step = amax * dt;
+        // Relative to the moving goal: the error before this cycle's move, and
+        // the fastest speed from which the joint still stops on the goal.
+        let r_max = braking_speed((e - v_goal * dt).abs(), step, dt);
+        let wanted = v_goal + (exact - v_goal).clamp(-r_max, r_max);
+        let v = wanted
+            .clamp(track.velocity - step, track.velocity + step)
+            .clamp(-vmax, vmax);
+        let reached = (v - exact).abs() * dt <= ON_TARGET_RAD;
+        let next = if reached {
+            goal
+        } else {
+            track.position + v * dt
+        };
+        let limiting = !reached;
+        if limiting && !track.limiting {
+            self.limited_events += 1;
+        }
+        *track = Track {
+            position: next,
+            velocity: if reached { exact } else { v },
+            limiting,
+        };
+        next
+    }
+}
+
+/// The fastest speed that still stops within `distance`, slowing by `step`
+/// per cycle of `dt` and counting this cycle's move: from speed v the moves are
+/// v, v − step, … down to the last positive one, and this inverts their sum.
+fn braking_speed(distance: f64, step: f64, dt: f64) -> f64 {
+    let n = ((0.25 + 2.0 * distance / (step * dt)).sqrt() - 0.5)
+        .floor()
+        .max(0.0);
+    distance / (dt * (n + 1.0)) + step * n / 2.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DT: f64 = 0.002;
+
+    fn limits(max_speed: f64, max_accel: f64) -> [JointLimits; MAX_JOINTS] {
+        [JointLimits {
+            max_speed,
+            max_accel,
+        }; MAX_JOINTS]
+    }
+
+    #[test]
+    fn a_smooth_target_within_the_limits_is_followed_exactly() {
+        let mut ip = Interpolator::new(DT, DT, limits(2.0, 20.0));
+        ip.reset(0, 0.0);
+        // x = A(1 − cos ωt) from rest: at most 1 rad/s and 2 rad/s². The master
+        // samples it 0.7 ms before each bus cycle; extrapolating by its
+        // feed-forward lands within the curvature term ½·a·age² of the path.
+        let (a, w, age) = (0.5, 2.0, 0.0007);
+        let x = |t: f64| a * (1.0 - (w * t).cos());
+        let v = |t: f64| a * w * (w * t).sin();
+        for k in 1..2000 {
+            let t = k as f64 * DT;
+            let out = ip.step(0, x(t - age), v(t - age), age);
+            assert!(
+                (out - x(t)).abs() < 0.5 * 2.0 * age * age,
+                "cycle {k}: {out} vs {}",
+                x(t)
+            );
+        }
+        assert_eq!(ip.limited_events(), 0);
+    }
+
+    #[test]
+    fn extrapolation_stops_after_one_master_period() {
+        let mut ip = Interpolator::new(DT, DT, limits(2.0, 1e6));
+        ip.reset(0, 1.0);
+        assert!((ip.step(0, 1.0, 0.5, 0.001) - 1.0005).abs() < 1e-12);
+        // The master fell silent: however old its setpoint, it moves at most one period on.
+        let mut last = 0.0;
+        for age_ms in [2, 4, 6, 50, 1000] {
+            last = ip.step(0, 1.0, 0.5, age_ms as f64 * 1e-3);
+        }
+        assert!((last - 1.001).abs() < 1e-12, "{last}");
+        assert_eq!(ip.limited_events(), 0);
+    }
+
+    #[test]
+    fn a_jump_becomes_a_ramp_within_the_limits_without_overshoot() {
+        let (vmax, amax) = (1.5, 15.0);
+        let mut ip = Interpolator::new(DT, DT, limits(vmax, amax));
+        ip.reset(2, 0.0);
+        let mut prev = (0.0, 0.0);
+        let mut reached_at = None;
+        for k in 0..1000 {
+            let p = ip.step(2, 0.5, 0.0, 0.0);
+            let v = (p - prev.0) / DT;
+            let a = (v - prev.1) / DT;
+            assert!(v.abs() <= vmax + 1e-9, "cycle {k}: speed {v}");
+            assert!(
+                a.abs() <= amax * (1.0 + 1e-9),
+                "cycle {k}: acceleration {a}"
+            );
+            assert!(p <= 0.5 + 1e-12, "cycle {k}: overshoot to {p}");
+            prev = (p, v);
+            if p == 0.5 && reached_at.is_none() {
+                reached_at = Some(k);
+            }
+        }
+        // Trapezoid: 0.1 s up, 0.1 s down, 0.233 s cruising, about 0.433 s in all.
+        let k = reached_at.expect("the ramp arrives");
+        assert!((200..240).contains(&k), "arrived after {k} cycles");
+        assert_eq!(ip.limited_events(), 1, "one ramp, one warning");
+        assert!(!ip.limiting(2));
+        assert_eq!(ip.velocity(2), 0.0);
+    }
+
+    #[test]
+    fn each_jump_ramps_and_counts_once() {
+        let mut ip = Interpolator::new(DT, DT, limits(1.0, 10.0));
+        ip.reset(0, 0.0);
+        for _ in 0..300 {
+            ip.step(0, 0.2, 0.0, 0.0);
+        }
+        assert_eq!(ip.position(0), 0.2);
+        for _ in 0..300 {
+            ip.step(0, -0.2, 0.0, 0.0);
+        }
+        assert_eq!(ip.position(0), -0.2);
+        assert_eq!(ip.limited_events(), 2);
+    }
+
+    #[test]
+    fn a_feed_forward_over_the_speed_limit_is_clamped() {
+        let mut ip = Interpolator::new(DT, DT, limits(1.0, 1e6));
+        ip.reset(0, 0.0);
+        // A hostile feed-forward extrapolates at most at the speed limit.
+        let p = ip.step(0, 0.0, 1e9, 0.002);
+        assert!((p - 0.002).abs() < 1e-12, "{p}");
+    }
+
+    #[test]
+    fn a_non_finite_setpoint_holds() {
+        let mut ip = Interpolator::new(DT, DT, limits(1.0, 10.0));
+        ip.reset(1, 0.3);
+        assert_eq!(ip.step(1, f64::NAN, 0.0, 0.0), 0.3);
+        assert_eq!(ip.step(1, 0.3, f64::INFINITY, 0.0), 0.3);
+        assert_eq!(ip.velocity(1), 0.0);
+    }
+
+    #[test]
+    fn hold_comes_to_rest_at_the_acceleration_limit() {
+        let mut ip = Interpolator::new(DT, DT, limits(1.0, 10.0));
+        ip.reset(0, 0.0);
+        for _ in 0..100 {
+            ip.step(0, 5.0, 0.0, 0.0);
+        }
+        assert_eq!(ip.velocity(0), 1.0, "cruising at the speed limit");
+        let from = ip.position(0);
+        let mut cycles = 0;
+        while ip.velocity(0) != 0.0 {
+            let v = ip.velocity(0);
+            ip.hold(0);
+            assert!(v - ip.velocity(0) <= 10.0 * DT + 1e-12);
+            cycles += 1;
+            assert!(cycles < 100, "does not come to rest");
+        }
+        assert!(
+            (50..=51).contains(&cycles),
+            "1 rad/s at 10 rad/s² is 0.1 s, not {cycles} cycles"
+        );
+        // Stopping distance v²/2a = 0.05 rad, give or take the discretisation.
+        assert!((ip.position(0) - from - 0.05).abs() < 0.002);
+        let rest = ip.position(0);
+        ip.hold(0);
+        assert_eq!(ip.position(0), rest);
+        assert_eq!(ip.limited_events(), 1, "holding is no warning");
+    }
+
+    #[test]
+    fn braking_speed_inverts_the_stopping_distance() {
+        let (step, dt) = (0.02, 0.002);
+        for v in [0.0, 0.005, 0.02, 0.03, 0.5, 1.234] {
+            // Moves v, v − step, …: the distance they cover.
+            let (mut d, mut u) = (0.0, v);
+            while u > 0.0 {
+                d += u * dt;
+                u -= step;
+            }
+            assert!((braking_speed(d, step, dt) - v).abs() < 1e-9, "{v}");
+        }
+    }
+
+    #[test]
+    fn reset_starts_at_rest() {
+        let mut ip = Interpolator::new(DT, DT, limits(1.0, 10.0));
+        ip.reset(0, 0.0);
+        for _ in 0..50 {
+            ip.step(0, 1.0, 0.0, 0.0);
+        }
+        assert!(ip.velocity(0) > 0.5);
+        ip.reset(0, 0.4);
+        assert_eq!((ip.position(0), ip.velocity(0)), (0.4, 0.0));
+        // From rest the first cycle accelerates by at most amax·dt.
+        let p = ip.step(0, 1.0, 0.0, 0.0);
+        assert!((p - 0.4 - 10.0 * DT * DT).abs() < 1e-12, "{p}");
+    }
+}
