@@ -13,7 +13,7 @@
 
 use proto::modbus::MAX_JOINTS;
 
-/// Tolerance below which the limited output counts as on the target, rad: rounding only.
+/// Tolerance below which the output counts as on the target, rad: rounding only.
 const ON_TARGET_RAD: f64 = 1e-9;
 
 /// The limits of one joint.
@@ -157,7 +157,9 @@ impl Interpolator {
         } else {
             track.position + v * dt
         };
-        let limiting = !reached;
+        // Lagging by less than one master period at full speed is smoothing of
+        // the master's timing noise; beyond it the setpoint jumped.
+        let limiting = !reached && (goal - next).abs() > vmax * self.horizon.max(dt);
         if limiting && !track.limiting {
             self.limited_events += 1;
         }
@@ -167,6 +169,44 @@ impl Interpolator {
             limiting,
         };
         next
+    }
+}
+
+/// The master's sample clock as seen from motion-ctrl: when each setpoint was
+/// taken, estimated from the arrival times of the sequence numbers.
+///
+/// The master steps its planner by a fixed period, but its writes arrive with
+/// the jitter of its timer and of the network; taking the arrival time as the
+/// sample time would turn that jitter into position noise of speed × jitter.
+/// Each sequence step is one master period, so the estimate advances by the
+/// period per step and is pulled a sixteenth of the way towards each arrival;
+/// an arrival over a period off (a restart, a long stall) starts it afresh.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SampleClock {
+    /// Estimated sample time of the last sequence, ns on the caller's clock, and that sequence.
+    last: Option<(u64, u16)>,
+}
+
+impl SampleClock {
+    /// Takes in that `sequence` arrived at `arrival_ns`; returns its estimated
+    /// sample time, ns. A repeated sequence keeps the previous estimate.
+    pub fn observe(&mut self, sequence: u16, arrival_ns: u64, period_ns: u64) -> u64 {
+        let est = match self.last {
+            Some((t, seq)) if seq == sequence => return t,
+            Some((t, seq)) => {
+                let steps = u64::from(sequence.wrapping_sub(seq));
+                let predicted = t.saturating_add(steps.saturating_mul(period_ns));
+                let err = arrival_ns as i128 - predicted as i128;
+                if err.unsigned_abs() > u128::from(period_ns) {
+                    arrival_ns
+                } else {
+                    (predicted as i128 + err / 16) as u64
+                }
+            }
+            None => arrival_ns,
+        };
+        self.last = Some((est, sequence));
+        est
     }
 }
 
@@ -319,6 +359,27 @@ mod tests {
         ip.hold(0);
         assert_eq!(ip.position(0), rest);
         assert_eq!(ip.limited_events(), 1, "holding is no warning");
+    }
+
+    #[test]
+    fn the_sample_clock_filters_arrival_jitter() {
+        let mut c = SampleClock::default();
+        let period = 2_000_000;
+        // Arrivals 0.3 ms after each sample, ±0.5 ms of timer jitter.
+        let jitter = [0, 500_000, -500_000, 250_000, -250_000];
+        let mut worst = 0i64;
+        for k in 0..400u64 {
+            let arrival = (k * period + 300_000) as i64 + jitter[(k % 5) as usize];
+            let est = c.observe(k as u16, arrival as u64, period) as i64;
+            if k > 100 {
+                worst = worst.max((est - (k * period + 300_000) as i64).abs());
+            }
+        }
+        assert!(worst < 200_000, "estimate off by {worst} ns");
+        // A repeated sequence keeps its time; a jump of several periods starts afresh.
+        let t = c.observe(399, 10, period);
+        assert_eq!(t, c.observe(399, 10_000_000_000, period));
+        assert_eq!(c.observe(5, 2_000_000_000_000, period), 2_000_000_000_000);
     }
 
     #[test]

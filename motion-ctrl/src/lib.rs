@@ -355,7 +355,10 @@ impl MotionCtrl {
         } = self;
         let dof = assembly.dof();
         let period = Duration::from_micros(u64::from(config.cycle_us));
-        let image = Arc::new(ProcessImage::new(dof, CycleTiming::new(period)));
+        let image = Arc::new(
+            ProcessImage::new(dof, CycleTiming::new(period))
+                .with_master_period(Duration::from_micros(u64::from(config.master_cycle_us))),
+        );
         tracing::info!(
             modbus = %modbus.local_addr().map_err(|source| Error::Serve { what: "modbus server", source })?,
             http = %http.local_addr().map_err(|source| Error::Serve { what: "http server", source })?,

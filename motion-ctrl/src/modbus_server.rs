@@ -73,7 +73,9 @@ impl MapService {
         };
         if r.is_ok() && writes_sequence(&req) {
             // Stamped under the map's lock, so the cycle reads a setpoint and its time together.
-            self.image.stamp_setpoints(std::time::Instant::now());
+            let sequence = map.setpoints().sequence;
+            self.image
+                .stamp_setpoints(sequence, std::time::Instant::now());
         }
         drop(map);
         r.map_err(|e| {

@@ -15,6 +15,7 @@ use proto::canopen::{NmtState, Tpdo1, Tpdo2};
 use proto::modbus::{FaultCode, MAX_JOINTS};
 
 use crate::cycle::{BootPhase, CycleInput};
+use crate::interpolator::SampleClock;
 use crate::register_map::RegisterMap;
 use crate::timing::CycleTiming;
 
@@ -122,6 +123,10 @@ pub struct ProcessImage {
     /// When the master last wrote its sequence register, ns after `origin` plus
     /// one (0: never); stored while `registers` is held, so the pair is consistent.
     pub setpoints_at_ns: AtomicU64,
+    /// The master's sample clock, fed by the Modbus server under `registers`.
+    pub sample_clock: Mutex<SampleClock>,
+    /// The master's cycle, ns, for the sample clock.
+    pub master_period_ns: u64,
     /// Per node, from the bus receiver.
     pub nodes: Mutex<[NodeImage; MAX_JOINTS]>,
     /// From the boot task.
@@ -137,6 +142,12 @@ pub struct ProcessImage {
 }
 
 impl ProcessImage {
+    /// The same image for a master cycle of `period` (2 ms unless set).
+    pub fn with_master_period(mut self, period: Duration) -> Self {
+        self.master_period_ns = period.as_nanos().clamp(1, u128::from(u64::MAX)) as u64;
+        self
+    }
+
     /// A fresh image for `dof` joints and a cycle of `timing`'s period.
     pub fn new(dof: usize, timing: CycleTiming) -> Self {
         Self {
@@ -144,6 +155,8 @@ impl ProcessImage {
             origin: Instant::now(),
             registers: Mutex::new(RegisterMap::new()),
             setpoints_at_ns: AtomicU64::new(0),
+            sample_clock: Mutex::new(SampleClock::default()),
+            master_period_ns: 2_000_000,
             nodes: Mutex::new([NodeImage::default(); MAX_JOINTS]),
             boot: Mutex::new(BootImage::default()),
             bus_bits: AtomicU64::new(0),
@@ -153,13 +166,13 @@ impl ProcessImage {
         }
     }
 
-    /// Records that the master wrote its sequence register now; call with `registers` held.
-    pub fn stamp_setpoints(&self, now: Instant) {
+    /// Records that the master wrote `sequence` now; call with `registers` held.
+    /// The stamp is the master's estimated sample time (see [`SampleClock`]).
+    pub fn stamp_setpoints(&self, sequence: u16, now: Instant) {
         let ns = now.saturating_duration_since(self.origin).as_nanos();
-        self.setpoints_at_ns.store(
-            (ns.min(u128::from(u64::MAX - 1)) + 1) as u64,
-            Ordering::Relaxed,
-        );
+        let ns = ns.min(u128::from(u64::MAX - 1)) as u64;
+        let est = lock(&self.sample_clock).observe(sequence, ns, self.master_period_ns);
+        self.setpoints_at_ns.store(est + 1, Ordering::Relaxed);
     }
 
     /// Takes the cycle's inputs: the setpoints, their age at `now`, and what
