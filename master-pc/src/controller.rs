@@ -4,10 +4,16 @@
 //! cycle task around it does read → update → write with one Modbus FC23
 //! transaction and applies operator commands between cycles.
 
-use proto::hmi::{ErrorBody, MoveJ, OperatorState};
+use std::sync::Arc;
+
+use kinematics::Assembly;
+use proto::hmi::{ErrorBody, ErrorCode, Jog, MoveJ, OperatorState};
 use proto::modbus::{to_micro, CommandWord, Feedback, Setpoints, MAX_JOINTS};
 use serde_json::{json, Value};
 
+use crate::cartesian::{LineMotion, LinePlan};
+use crate::collision::{thresholds, CollisionDetector};
+use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
 use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
 
@@ -70,6 +76,12 @@ pub enum ControlOp {
     Home,
     /// Joint move.
     MoveJ(MoveJ),
+    /// Joint move to an IK solution of a pose (solved off the cycle).
+    MoveP(MoveJ),
+    /// Straight-line move, planned and checked off the cycle.
+    MoveL(Box<LinePlan>),
+    /// Start or renew a jog.
+    Jog(Jog),
     /// Scale every motion's speed.
     SetSpeedOverride(f64),
 }
@@ -110,17 +122,41 @@ pub struct Snapshot {
     pub misses: u64,
     /// Wall-clock time of the cycle, seconds since the UNIX epoch.
     pub time: f64,
+    /// The filtered external torque estimate per joint, N·m.
+    pub tau_ext: [f64; MAX_JOINTS],
+    /// The position the planner holds (where the next motion starts).
+    pub hold: [f64; MAX_JOINTS],
+}
+
+/// A running motion other than a joint move.
+// Both variants live inline in the controller for its whole life; boxing
+// the larger would allocate on every move_l.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, Copy)]
+enum Cartesian {
+    /// A `move_l`.
+    Line(LineMotion),
+    /// A jog.
+    Jog(JogMotion),
 }
 
 /// The master's cycle core.
 #[derive(Debug)]
 pub struct Controller {
+    /// The arm's model, for IK, jogs and the external torque estimate.
+    assembly: Arc<Assembly>,
     /// Joints of the assembly.
     dof: usize,
     /// Operator state machine.
     supervisor: Supervisor,
-    /// Joint-space motion.
+    /// Joint-space motion; also holds the position between motions.
     planner: Planner,
+    /// A running line or jog; `None` while joint moves (or nothing) run.
+    cartesian: Option<Cartesian>,
+    /// The external torque estimator and collision check.
+    collision: CollisionDetector,
+    /// Velocity setpoint of the cycle before the last, for the setpoint acceleration.
+    prev_dq: [f64; MAX_JOINTS],
     /// Last measured joint state.
     measured: Measured,
     /// Last good feedback, `None` while the link is down.
@@ -136,13 +172,23 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// A controller in `disconnected` for `planner`'s joints.
-    pub fn new(planner: Planner) -> Self {
+    /// A controller in `disconnected` for `assembly` with `planner`'s limits;
+    /// `collision_threshold` (N·m) applies to the largest module, the others
+    /// scale by rated torque (see [`thresholds`]).
+    pub fn new(assembly: Arc<Assembly>, planner: Planner, collision_threshold: f64) -> Self {
         let dof = planner.dof();
+        let collision = CollisionDetector::new(
+            thresholds(&assembly, collision_threshold),
+            assembly.payload(),
+        );
         Self {
+            assembly,
             dof,
             supervisor: Supervisor::new(),
             planner,
+            cartesian: None,
+            collision,
+            prev_dq: [0.0; MAX_JOINTS],
             measured: Measured::default(),
             feedback: None,
             exceptions: 0,
@@ -210,17 +256,40 @@ impl Controller {
                 self.supervisor.link_down();
             }
         }
-        let cyclic = self.supervisor.cyclic();
-        if cyclic {
-            if let Some(f) = self.planner.step(dt, &mut self.setpoint) {
-                self.supervisor.motion_ended(match f {
-                    Finish::Reached => Cause::MotionFinished,
-                    Finish::Stopped => Cause::MotionStopped,
+        // The feedback answers the setpoints written last cycle: the model
+        // uses that cycle's setpoint velocity and acceleration.
+        let mut ddq = [0.0; MAX_JOINTS];
+        for ((a, v), v0) in ddq.iter_mut().zip(&self.setpoint.dq).zip(&self.prev_dq) {
+            *a = (v - v0) / dt;
+        }
+        self.prev_dq = self.setpoint.dq;
+        if let LinkInput::Feedback(_) = input {
+            let position_mode = self.supervisor.cyclic();
+            let hit = self.collision.update(
+                &self.assembly,
+                &self.measured.q,
+                &self.measured.tau,
+                &self.setpoint.dq,
+                &ddq,
+                dt,
+            );
+            if let Some(c) = hit.filter(|_| position_mode) {
+                self.supervisor.protective_stop(Cause::Collision {
+                    joint: c.joint as u8,
+                    torque_mnm: (c.torque * 1e3) as i32,
+                    threshold_mnm: (c.threshold * 1e3) as i32,
                 });
             }
-        } else {
+        }
+        if self.supervisor.cyclic() {
+            self.step_motion(dt);
+        }
+        let cyclic = self.supervisor.cyclic();
+        if !cyclic {
             // Until the drives follow setpoints, the target is where the arm
             // is, so that switching to cyclic position mode moves nothing.
+            self.collision.reset();
+            self.cartesian = None;
             self.planner.hold_at(&self.measured.q[..n]);
             self.setpoint.q = self.measured.q;
             self.setpoint.dq = [0.0; MAX_JOINTS];
@@ -245,6 +314,49 @@ impl Controller {
             }
         }
         &self.setpoints
+    }
+
+    /// Advances the running motion by one cycle. No allocation.
+    fn step_motion(&mut self, dt: f64) {
+        let n = self.dof;
+        match &mut self.cartesian {
+            None => {
+                if let Some(f) = self.planner.step(dt, &mut self.setpoint) {
+                    self.supervisor.motion_ended(match f {
+                        Finish::Reached => Cause::MotionFinished,
+                        Finish::Stopped => Cause::MotionStopped,
+                    });
+                }
+            }
+            Some(Cartesian::Line(m)) => {
+                let ov = self.planner.slew_override(dt);
+                match m.step(&self.assembly, dt, ov, &mut self.setpoint) {
+                    Ok(None) => {}
+                    Ok(Some(f)) => {
+                        self.planner.hold_at(&self.setpoint.q[..n]);
+                        self.cartesian = None;
+                        self.supervisor.motion_ended(match f {
+                            Finish::Reached => Cause::MotionFinished,
+                            Finish::Stopped => Cause::MotionStopped,
+                        });
+                    }
+                    Err(lost) => {
+                        self.cartesian = None;
+                        self.supervisor.protective_stop(Cause::PathLost {
+                            at_um: (lost.at_m * 1e6) as u32,
+                        });
+                    }
+                }
+            }
+            Some(Cartesian::Jog(m)) => {
+                let ov = self.planner.slew_override(dt);
+                if let Some(end) = m.step(&self.assembly, dt, ov, &mut self.setpoint) {
+                    self.planner.hold_at(&self.setpoint.q[..n]);
+                    self.cartesian = None;
+                    self.supervisor.motion_ended(Cause::JogEnded(end));
+                }
+            }
+        }
     }
 
     /// Applies an operator command between cycles.
@@ -279,14 +391,19 @@ impl Controller {
                 done(self)
             }
             ControlOp::Stop => {
-                self.planner.stop();
-                if !self.planner.is_moving() {
+                match &mut self.cartesian {
+                    Some(Cartesian::Line(m)) => m.stop(),
+                    Some(Cartesian::Jog(m)) => m.stop(),
+                    None => self.planner.stop(),
+                }
+                if !self.planner.is_moving() && self.cartesian.is_none() {
                     self.supervisor.motion_ended(Cause::MotionStopped);
                 }
                 done(self)
             }
             ControlOp::SetSpeedOverride(v) => {
-                self.planner.set_override(v)?;
+                self.planner
+                    .set_override_during(v, self.cartesian.is_some())?;
                 Ok(Reply::Done(json!({ "speed_override": v })))
             }
             ControlOp::Home => {
@@ -294,7 +411,47 @@ impl Controller {
                 self.start_move(Op::Home, &home[..self.dof], None)
             }
             ControlOp::MoveJ(m) => self.start_move(Op::MoveJ, &m.target, m.speed),
+            ControlOp::MoveP(m) => self.start_move(Op::MoveP, &m.target, m.speed),
+            ControlOp::MoveL(plan) => self.start_line(*plan),
+            ControlOp::Jog(j) => self.jog(&j),
         }
+    }
+
+    fn start_line(&mut self, plan: LinePlan) -> Result<Reply, ErrorBody> {
+        self.supervisor.may_move()?;
+        let n = self.dof;
+        let hold = self.planner.hold();
+        if (0..n).any(|j| (plan.start[j] - hold[j]).abs() > 1e-9) {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                "the arm moved while the line was being checked; send move_l again",
+            ));
+        }
+        self.cartesian = Some(Cartesian::Line(LineMotion::new(plan)));
+        self.supervisor.begin_motion(Op::MoveL);
+        Ok(Reply::Done(json!({
+            "duration_s": plan.duration() / self.planner.requested_override(),
+            "length_m": plan.path.length(),
+            "speed": plan.tcp_speed,
+            "samples_checked": plan.samples,
+        })))
+    }
+
+    fn jog(&mut self, j: &Jog) -> Result<Reply, ErrorBody> {
+        jog::check(j, self.dof)?;
+        if let Some(Cartesian::Jog(m)) = &mut self.cartesian {
+            if m.same_axis(j) {
+                m.renew(j);
+                return Ok(Reply::Done(json!({ "state": state_name(self.state()) })));
+            }
+        }
+        self.supervisor.may_move()?;
+        if j.speed == 0.0 {
+            return Ok(Reply::Done(json!({ "state": state_name(self.state()) })));
+        }
+        self.cartesian = Some(Cartesian::Jog(JogMotion::new(j)));
+        self.supervisor.begin_motion(Op::Jog);
+        Ok(Reply::Done(json!({ "state": state_name(self.state()) })))
     }
 
     fn start_move(
@@ -333,6 +490,12 @@ impl Controller {
             cycles: 0,
             misses: 0,
             time: 0.0,
+            tau_ext: *self.collision.tau_ext(),
+            hold: {
+                let mut h = [0.0; MAX_JOINTS];
+                h[..self.dof].copy_from_slice(self.planner.hold());
+                h
+            },
         }
     }
 }
@@ -349,7 +512,7 @@ mod tests {
 
     fn controller() -> Controller {
         let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
-        Controller::new(Planner::new(&a))
+        Controller::new(Arc::new(a.clone()), Planner::new(&a), 15.0)
     }
 
     /// A field level that follows the written setpoints at once.
@@ -360,9 +523,14 @@ mod tests {
             last_sequence: sp.sequence,
             ..Default::default()
         };
+        // The torque sensors read what holds the arm still: the model's gravity.
+        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
+        let mut g = [0.0; 6];
+        a.gravity_torques_into(q, &a.payload(), &mut g);
         for j in 0..6 {
             f.joints[j] = JointFeedback {
                 position: to_micro(q[j]),
+                torque: (g[j] * 1e3).round() as i32,
                 drive_status: drive.status_bits(),
                 ..Default::default()
             };

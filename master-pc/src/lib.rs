@@ -9,10 +9,13 @@
 //! Architecture invariant: master-pc reaches motion-ctrl only through the
 //! Modbus map of `proto::modbus`, and clients only through `proto::hmi`.
 
+pub mod cartesian;
+pub mod collision;
 pub mod controller;
 pub mod cycle;
 pub mod framing;
 pub mod http;
+pub mod jog;
 pub mod ledger;
 pub mod metrics;
 pub mod planner;
@@ -65,6 +68,11 @@ pub struct Config {
     /// How long `enable` waits for every drive to reach Operation enabled, ms.
     #[arg(long, env = "MODARM_MASTER_ENABLE_TIMEOUT_MS", default_value_t = 5000)]
     pub enable_timeout_ms: u64,
+    /// Collision threshold of the largest joint module, N·m: a filtered
+    /// external torque estimate over it is a protective stop. Smaller
+    /// modules get it scaled by their rated torque, at least 2 N·m.
+    #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM", default_value_t = crate::collision::DEFAULT_THRESHOLD_NM)]
+    pub collision_threshold_nm: f64,
 }
 
 impl Config {
@@ -79,6 +87,7 @@ impl Config {
             cycle_us: 2000,
             telemetry_hz: 50.0,
             enable_timeout_ms: 5000,
+            collision_threshold_nm: crate::collision::DEFAULT_THRESHOLD_NM,
         }
     }
 }
@@ -166,6 +175,13 @@ impl MasterPc {
                 why: "give a rate from 0 to 500 Hz (default 50)",
             });
         }
+        if !(config.collision_threshold_nm.is_finite() && config.collision_threshold_nm > 0.0) {
+            return Err(Error::Invalid {
+                flag: "--collision-threshold-nm",
+                value: config.collision_threshold_nm.to_string(),
+                why: "give a positive torque in N·m for the largest module (default 15)",
+            });
+        }
         let assembly = Assembly::load(&config.assembly).map_err(|source| Error::Assembly {
             name: config.assembly.clone(),
             source,
@@ -220,7 +236,11 @@ impl MasterPc {
             "master-pc serving"
         );
         let metrics = Arc::new(Metrics::default());
-        let controller = Controller::new(Planner::new(&self.assembly));
+        let controller = Controller::new(
+            self.assembly.clone(),
+            Planner::new(&self.assembly),
+            self.config.collision_threshold_nm,
+        );
         let (snap_tx, snap_rx) = watch::channel(controller.snapshot());
         let (cmd_tx, cmd_rx) = mpsc::channel(64);
         let (ev_tx, _) = broadcast::channel(256);

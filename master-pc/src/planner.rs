@@ -118,7 +118,7 @@ pub enum Finish {
 
 /// Fraction of distance and of cruise speed covered after fraction `u` of a
 /// sin² acceleration pulse that takes the speed from 0 to 1.
-fn ramp(u: f64) -> (f64, f64) {
+pub(crate) fn ramp(u: f64) -> (f64, f64) {
     let two_pi_u = 2.0 * PI * u;
     (
         u * u / 2.0 + (two_pi_u.cos() - 1.0) / (4.0 * PI * PI),
@@ -236,6 +236,12 @@ impl Planner {
 
     /// Sets the speed override, a fraction in (0, 1]; it takes effect at a bounded rate.
     pub fn set_override(&mut self, value: f64) -> Result<(), ErrorBody> {
+        self.set_override_during(value, false)
+    }
+
+    /// [`Planner::set_override`] while another motion than a joint move may
+    /// run (`other_motion`): then the override slews as for a joint move.
+    pub fn set_override_during(&mut self, value: f64, other_motion: bool) -> Result<(), ErrorBody> {
         if !(value.is_finite() && value > 0.0 && value <= 1.0) {
             return Err(ErrorBody::new(
                 ErrorCode::BadRequest,
@@ -243,7 +249,7 @@ impl Planner {
             ));
         }
         self.override_target = value;
-        if self.motion.is_none() {
+        if self.motion.is_none() && !other_motion {
             // Nothing moves, so the new override cannot step a velocity.
             self.speed_override = value;
         }
@@ -359,12 +365,25 @@ impl Planner {
         }
     }
 
-    /// Advances by `dt` seconds; writes the setpoint into `out` and reports a
-    /// motion that ended in this step. No allocation.
-    pub fn step(&mut self, dt: f64, out: &mut Setpoint) -> Option<Finish> {
+    /// Moves the override in effect `dt` seconds towards the one asked for,
+    /// at a bounded rate, and returns it; motions other than joint moves
+    /// call it every cycle so the override scales them too.
+    pub fn slew_override(&mut self, dt: f64) -> f64 {
         let max_change = OVERRIDE_SLEW_PER_S * dt;
         self.speed_override +=
             (self.override_target - self.speed_override).clamp(-max_change, max_change);
+        self.speed_override
+    }
+
+    /// The joint limits the planner enforces.
+    pub fn axes(&self) -> &[Axis] {
+        &self.axes
+    }
+
+    /// Advances by `dt` seconds; writes the setpoint into `out` and reports a
+    /// motion that ended in this step. No allocation.
+    pub fn step(&mut self, dt: f64, out: &mut Setpoint) -> Option<Finish> {
+        self.slew_override(dt);
         let n = self.dof();
         let (s, sd, finish) = match &mut self.motion {
             None => (None, 0.0, None),
@@ -409,7 +428,7 @@ impl Planner {
 }
 
 /// The normalized profile at time `t`: path fraction and its rate.
-fn profile(v: f64, ta: f64, tc: f64, t: f64) -> (f64, f64) {
+pub(crate) fn profile(v: f64, ta: f64, tc: f64, t: f64) -> (f64, f64) {
     let total = 2.0 * ta + tc;
     if t <= 0.0 {
         (0.0, 0.0)

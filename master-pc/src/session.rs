@@ -8,7 +8,7 @@ use futures::StreamExt;
 use kinematics::Assembly;
 use proto::hmi::{
     parse_client_line, to_line, AssemblyInfo, ClientMessage, Command, ErrorBody, ErrorCode, Event,
-    Hello, OperatorState, Request, Response, Role, ServerMessage, Welcome, MAX_LINE_BYTES,
+    Hello, MoveJ, OperatorState, Request, Response, Role, ServerMessage, Welcome, MAX_LINE_BYTES,
     PROTOCOL_VERSION,
 };
 use serde_json::{json, Value};
@@ -20,6 +20,7 @@ use tokio::time::timeout;
 use tokio_util::codec::FramedRead;
 use tokio_util::sync::CancellationToken;
 
+use crate::cartesian::{ik_answer, plan_line, pose_target, Pose};
 use crate::controller::{ControlOp, Reply, Snapshot};
 use crate::cycle::ControlRequest;
 use crate::framing::{Frame, LineCodec};
@@ -350,7 +351,7 @@ struct Ctx {
 fn not_available(op: &str) -> ErrorBody {
     ErrorBody::new(
         ErrorCode::UnknownOp,
-        format!("operation {op} is not available in this build yet; use move_j, home, stop or the other listed operations"),
+        format!("operation {op} is not available in this build yet; use move_j, move_l, move_p, jog or the other listed operations"),
     )
 }
 
@@ -492,13 +493,63 @@ impl Ctx {
             Command::Home => ControlOp::Home,
             Command::MoveJ(m) => ControlOp::MoveJ(m),
             Command::SetSpeedOverride(s) => ControlOp::SetSpeedOverride(s.value),
-            Command::MoveL(_)
-            | Command::MoveP(_)
-            | Command::Jog(_)
-            | Command::RunProgram(_)
-            | Command::SetMode(_)
-            | Command::SetPayload(_)
-            | Command::Ik(_) => return Some(Err(not_available(&req.op))),
+            Command::Jog(j) => ControlOp::Jog(j),
+            Command::Ik(ik) => {
+                let snap = *self.shared.snapshot.borrow();
+                let a = self.shared.assembly.clone();
+                let n = a.dof();
+                let seed = ik.seed.unwrap_or_else(|| snap.measured.q[..n].to_vec());
+                let target = match Pose::from_wire(&ik.target) {
+                    Ok(t) => t,
+                    Err(e) => return Some(Err(e)),
+                };
+                return Some(
+                    tokio::task::spawn_blocking(move || ik_answer(&a, &target, &seed))
+                        .await
+                        .unwrap_or_else(|_| Err(internal())),
+                );
+            }
+            Command::MoveP(m) => {
+                let snap = *self.shared.snapshot.borrow();
+                let a = self.shared.assembly.clone();
+                let n = a.dof();
+                let seed = snap.hold[..n].to_vec();
+                let target = match Pose::from_wire(&m.target) {
+                    Ok(t) => t,
+                    Err(e) => return Some(Err(e)),
+                };
+                let q = tokio::task::spawn_blocking(move || pose_target(&a, &target, &seed))
+                    .await
+                    .unwrap_or_else(|_| Err(internal()));
+                match q {
+                    Ok(q) => ControlOp::MoveP(MoveJ {
+                        target: q,
+                        speed: m.speed,
+                    }),
+                    Err(e) => return Some(Err(e)),
+                }
+            }
+            Command::MoveL(m) => {
+                let target = match Pose::from_wire(&m.target) {
+                    Ok(t) => t,
+                    Err(e) => return Some(Err(e)),
+                };
+                // The path check takes many IK solves: it runs off the
+                // connection's task so that an estop on this link is read
+                // meanwhile.
+                let shared = self.shared.clone();
+                let out = self.out.clone();
+                let ident = self.ident.clone();
+                let id = req.id;
+                tokio::spawn(async move {
+                    let r = move_l(&shared, target, m.speed).await;
+                    finish(&shared, &out, &ident, id, r).await;
+                });
+                return None;
+            }
+            Command::RunProgram(_) | Command::SetMode(_) | Command::SetPayload(_) => {
+                return Some(Err(not_available(&req.op)))
+            }
         };
         match control(&self.shared, op).await {
             Ok(Reply::Done(v)) => Some(Ok(v)),
@@ -523,6 +574,50 @@ impl Ctx {
                 None
             }
         }
+    }
+}
+
+fn internal() -> ErrorBody {
+    ErrorBody::new(
+        ErrorCode::Internal,
+        "the IK computation failed; report this with the request",
+    )
+}
+
+/// Plans and checks a `move_l` from the held position off the cycle, then
+/// hands the checked plan to the cycle.
+async fn move_l(shared: &Shared, target: Pose, speed: Option<f64>) -> Result<Value, ErrorBody> {
+    let snap = *shared.snapshot.borrow();
+    // Refuse early what the cycle would refuse anyway, before the long check.
+    match snap.state {
+        OperatorState::Enabled => {}
+        OperatorState::Moving => {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                "a motion is running; wait for it to finish or send stop",
+            ))
+        }
+        OperatorState::Disabled => {
+            return Err(ErrorBody::new(
+                ErrorCode::NotEnabled,
+                "the drives are not enabled; send enable first",
+            ))
+        }
+        _ => {}
+    }
+    let a = shared.assembly.clone();
+    let n = a.dof();
+    let start = snap.hold[..n].to_vec();
+    let plan = tokio::task::spawn_blocking(move || plan_line(&a, &start, &target, speed))
+        .await
+        .map_err(|_| internal())?
+        .map_err(|e| e.to_body())?;
+    match plan {
+        None => Ok(json!({ "duration_s": 0.0, "length_m": 0.0 })),
+        Some(plan) => match control(shared, ControlOp::MoveL(Box::new(plan))).await? {
+            Reply::Done(v) => Ok(v),
+            Reply::EnablePending => Err(internal()),
+        },
     }
 }
 

@@ -11,6 +11,8 @@ use proto::canopen::{Cia402State, Statusword};
 use proto::hmi::{ErrorBody, ErrorCode, OperatorState};
 use proto::modbus::{CommandWord, FaultCode, Feedback, StatusWord};
 
+use crate::jog::JogEnd;
+
 /// Cycles the fault-reset bit stays set after a `reset` (a clean rising edge, then held briefly).
 pub const RESET_PULSE_CYCLES: u16 = 5;
 /// Cycles after a `reset` during which a fault still reported by motion-ctrl is not yet held against it.
@@ -37,6 +39,12 @@ pub enum Op {
     Home,
     /// `move_j`.
     MoveJ,
+    /// `move_l`.
+    MoveL,
+    /// `move_p`.
+    MoveP,
+    /// `jog`.
+    Jog,
 }
 
 impl Op {
@@ -51,6 +59,9 @@ impl Op {
             Op::EstopRelease => "estop_release",
             Op::Home => "home",
             Op::MoveJ => "move_j",
+            Op::MoveL => "move_l",
+            Op::MoveP => "move_p",
+            Op::Jog => "jog",
         }
     }
 }
@@ -97,6 +108,22 @@ pub enum Cause {
     },
     /// motion-ctrl refused the cycle's transaction repeatedly.
     ModbusException(u8),
+    /// The external torque estimate of a joint crossed its threshold.
+    Collision {
+        /// Joint index, from 0.
+        joint: u8,
+        /// The filtered external torque, mN·m.
+        torque_mnm: i32,
+        /// The joint's threshold, mN·m.
+        threshold_mnm: i32,
+    },
+    /// A running `move_l` lost its IK solution (it was checked before it started).
+    PathLost {
+        /// Distance along the line where it happened, µm.
+        at_um: u32,
+    },
+    /// A jog came to rest, and why.
+    JogEnded(JogEnd),
 }
 
 /// A readable name for a CiA 301 EMCY code used by the drives.
@@ -156,6 +183,23 @@ impl fmt::Display for Cause {
                 f,
                 "the assembly has {expected} joints but motion-ctrl found {found} on the bus; check the assembly and the bus"
             ),
+            Cause::Collision {
+                joint,
+                torque_mnm,
+                threshold_mnm,
+            } => write!(
+                f,
+                "collision: external torque {:.1} N·m on joint {} exceeds its threshold {:.1} N·m; clear the obstacle and send reset",
+                f64::from(torque_mnm) * 1e-3,
+                joint + 1,
+                f64::from(threshold_mnm) * 1e-3
+            ),
+            Cause::PathLost { at_um } => write!(
+                f,
+                "the line lost its IK solution {:.1} mm from its start; send reset and plan another path",
+                f64::from(at_um) * 1e-3
+            ),
+            Cause::JogEnded(end) => write!(f, "{end}"),
             Cause::ModbusException(code) => write!(
                 f,
                 "motion-ctrl refused the cycle's setpoints with Modbus exception {code:02}; check the register map and send reset"
@@ -354,6 +398,13 @@ impl Supervisor {
         }
     }
 
+    /// A protective stop (collision, lost path): quick stop, held until `reset`.
+    pub fn protective_stop(&mut self, cause: Cause) {
+        if !self.stopped_hard() {
+            self.go(OperatorState::ProtectiveStop, cause);
+        }
+    }
+
     /// The running motion came to rest.
     pub fn motion_ended(&mut self, cause: Cause) {
         if self.state == OperatorState::Moving {
@@ -450,7 +501,7 @@ impl Supervisor {
                 OperatorState::Disconnected => Err(unavailable()),
                 _ => Ok(true),
             },
-            Op::Stop | Op::Home | Op::MoveJ => Ok(true),
+            Op::Stop | Op::Home | Op::MoveJ | Op::MoveL | Op::MoveP | Op::Jog => Ok(true),
         }
     }
 

@@ -76,20 +76,18 @@ pub fn faults(s: &Snapshot, dof: usize) -> Vec<String> {
     out
 }
 
-/// One telemetry message from a snapshot; `tau_ext` is the measured torque
-/// minus the gravity model, a first estimate.
+/// One telemetry message from a snapshot; `tau_ext` is the collision
+/// detector's filtered external torque estimate.
 pub fn telemetry(seq: u64, s: &Snapshot, a: &Assembly) -> Telemetry {
     let n = a.dof().min(MAX_JOINTS);
     let q = &s.measured.q[..n];
-    let mut gravity = [0.0; MAX_JOINTS];
-    a.gravity_torques_into(q, &a.payload(), &mut gravity[..n]);
     let joints = (0..n)
         .map(|j| JointTelemetry {
             q: s.measured.q[j],
             dq: s.measured.dq[j],
             tau: s.measured.tau[j],
             tau_ext: if s.feedback.is_some() {
-                s.measured.tau[j] - gravity[j]
+                s.tau_ext[j]
             } else {
                 0.0
             },
@@ -132,7 +130,7 @@ mod tests {
     #[test]
     fn telemetry_carries_pose_drive_names_and_faults() {
         let a = Assembly::builtin("paper-6dof").unwrap();
-        let mut c = Controller::new(Planner::new(&a));
+        let mut c = Controller::new(std::sync::Arc::new(a.clone()), Planner::new(&a), 15.0);
         let q = [
             0.0,
             -std::f64::consts::FRAC_PI_2,

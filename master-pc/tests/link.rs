@@ -38,6 +38,10 @@ struct Field {
     refuse: bool,
     /// Whether transactions go unanswered (a hung motion-ctrl).
     silent: bool,
+    /// External torque on each joint, N·m (a collision), added to the model's.
+    external: [f64; MAX_JOINTS],
+    /// The arm, for the torques its sensors read.
+    arm: kinematics::Assembly,
 }
 
 impl Field {
@@ -80,11 +84,16 @@ impl Field {
             bus_load: 420,
             ..Default::default()
         };
-        for j in 0..DOF {
+        // The sensors read what holds the arm where it is, plus any push.
+        let q: [f64; DOF] = std::array::from_fn(|j| proto::modbus::from_micro(self.pos[j]));
+        let mut g = [0.0; DOF];
+        self.arm
+            .gravity_torques_into(&q, &self.arm.payload(), &mut g);
+        for (j, gj) in g.iter().enumerate() {
             f.joints[j] = JointFeedback {
                 position: self.pos[j],
                 velocity: 0,
-                torque: 1000 * j as i32,
+                torque: ((gj + self.external[j]) * 1e3).round() as i32,
                 drive_status: self.drive[j].status_bits(),
                 drive_error: 0,
             };
@@ -162,6 +171,8 @@ async fn start_fake(pos: [i32; MAX_JOINTS]) -> (SocketAddr, Arc<Mutex<Field>>) {
         cycle: 0,
         refuse: false,
         silent: false,
+        external: [0.0; MAX_JOINTS],
+        arm: kinematics::Assembly::builtin("paper-6dof").unwrap(),
     }));
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
@@ -333,13 +344,7 @@ async fn hello_with_the_token_gets_the_assembly_and_health_reports() {
         (r["result"]["position"][2].as_f64().unwrap() - 0.95).abs() < 1e-3,
         "{r}"
     );
-    let r = c
-        .request(
-            3,
-            "move_l",
-            json!({"target":{"position":[0.5,0,0.5],"rpy":[0,0,0]}}),
-        )
-        .await;
+    let r = c.request(3, "run_program", json!({"waypoints":[]})).await;
     assert_eq!(r["error"]["code"], "unknown_op");
     assert!(r["error"]["message"]
         .as_str()
