@@ -83,8 +83,7 @@ impl CollisionDetector {
         &self.tau_ext
     }
 
-    /// Forgets the filter's state (while the drives do not follow setpoints,
-    /// brakes and enable transients are no collisions).
+    /// Forgets the filter's state (after a change of model, such as a new payload).
     pub fn reset(&mut self) {
         self.primed = false;
         self.tau_ext = [0.0; MAX_JOINTS];

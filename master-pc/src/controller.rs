@@ -288,7 +288,6 @@ impl Controller {
         if !cyclic {
             // Until the drives follow setpoints, the target is where the arm
             // is, so that switching to cyclic position mode moves nothing.
-            self.collision.reset();
             self.cartesian = None;
             self.planner.hold_at(&self.measured.q[..n]);
             self.setpoint.q = self.measured.q;

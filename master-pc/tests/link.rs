@@ -742,3 +742,249 @@ async fn a_lost_link_stops_motion_and_reconnects_disabled() {
     );
     m.stop().await;
 }
+
+/// A regular configuration of the paper's arm, away from every singularity.
+const REGULAR: [f64; DOF] = [0.3, 0.8, 0.9, 0.2, -0.9, 0.4];
+
+fn regular_urad() -> [i32; MAX_JOINTS] {
+    let mut p = [0; MAX_JOINTS];
+    for j in 0..DOF {
+        p[j] = proto::modbus::to_micro(REGULAR[j]);
+    }
+    p
+}
+
+fn vec3(v: &Value) -> [f64; 3] {
+    [0, 1, 2].map(|k| v[k].as_f64().unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ik_move_l_and_move_p_follow_the_pose_and_refuse_before_moving() {
+    let (modbus, field) = start_fake(regular_urad()).await;
+    let m = Master::start(modbus).await;
+    let (mut c, _) = Client::hello(m.listen, "operator", None).await;
+    c.state("disabled").await;
+    let pose = c.request(1, "fk", json!({ "joints": REGULAR })).await["result"].clone();
+
+    // Every solution, the one nearest the measured joints first.
+    let r = c.request(2, "ik", json!({ "target": pose })).await;
+    assert_eq!(r["ok"], true, "{r}");
+    let sols = r["result"]["solutions"].as_array().unwrap();
+    assert!(sols.len() > 1, "{r}");
+    for (j, want) in REGULAR.iter().enumerate() {
+        assert!(
+            (sols[0]["joints"][j].as_f64().unwrap() - want).abs() < 1e-6,
+            "{r}"
+        );
+    }
+    assert_eq!(sols[0]["within_limits"], true);
+    let r = c
+        .request(
+            3,
+            "ik",
+            json!({"target":{"position":[3.0,0,0],"rpy":[0,0,0]}}),
+        )
+        .await;
+    assert_eq!(r["error"]["code"], "unreachable", "{r}");
+    let r = c
+        .request(4, "ik", json!({"target": pose, "seed":[0, 0]}))
+        .await;
+    assert_eq!(r["error"]["code"], "bad_request", "{r}");
+
+    let r = c.request(5, "enable", json!({})).await;
+    assert_eq!(r["ok"], true, "{r}");
+
+    // A line out of reach is refused before anything moves, saying where.
+    let before = field.lock().unwrap().pos;
+    let far = json!({"position":[1.5, 0.5, 0.2], "rpy": pose["rpy"]});
+    let r = c.request(6, "move_l", json!({ "target": far })).await;
+    // Towards the edge of the workspace the elbow stretches: the joint
+    // speeds, the singularity or the reach refuse it, whichever comes first.
+    let code = r["error"]["code"].as_str().unwrap();
+    assert!(
+        ["unreachable", "limit", "singularity"].contains(&code),
+        "{r}"
+    );
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("mm from the start"),
+        "{r}"
+    );
+    let r = c.request(7, "move_p", json!({ "target": far })).await;
+    assert_eq!(r["error"]["code"], "unreachable", "{r}");
+    assert_eq!(field.lock().unwrap().pos, before);
+
+    // A 60 mm line: the flange stays on it, sampled from telemetry.
+    let p0 = vec3(&pose["position"]);
+    let p1 = [p0[0] - 0.05, p0[1] + 0.03, p0[2] - 0.01];
+    let r = c
+        .request(
+            8,
+            "move_l",
+            json!({"target":{"position": p1, "rpy": pose["rpy"]}, "speed": 0.05}),
+        )
+        .await;
+    assert_eq!(r["ok"], true, "{r}");
+    let len = r["result"]["length_m"].as_f64().unwrap();
+    assert!((len - 0.0592).abs() < 1e-3, "{r}");
+    let dir = [p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]].map(|v| v / len);
+    let mut worst: f64 = 0.0;
+    let mut samples = 0;
+    let mut moved = false;
+    loop {
+        let t = c.until("telemetry", |m| m["type"] == "telemetry").await;
+        let p = vec3(&t["tcp"]["position"]);
+        let d = [p[0] - p0[0], p[1] - p0[1], p[2] - p0[2]];
+        let along = d[0] * dir[0] + d[1] * dir[1] + d[2] * dir[2];
+        let off = [0, 1, 2].map(|k| d[k] - along * dir[k]);
+        worst = worst.max((off[0] * off[0] + off[1] * off[1] + off[2] * off[2]).sqrt());
+        samples += 1;
+        moved |= t["state"] == "moving";
+        let there = (0..3).all(|k| (p[k] - p1[k]).abs() < 1e-5);
+        if moved && t["state"] == "enabled" && there {
+            break;
+        }
+        assert!(samples < 500, "the line did not finish: {t}");
+    }
+    assert!(samples > 20, "{samples}");
+    assert!(worst < 0.5e-3, "deviation from the line {worst} m");
+
+    // move_p back to the first pose, through IK and a joint move.
+    let r = c
+        .request(9, "move_p", json!({ "target": pose, "speed": 0.5 }))
+        .await;
+    assert_eq!(r["ok"], true, "{r}");
+    c.until("back at the pose", |m| {
+        m["type"] == "telemetry"
+            && m["state"] == "enabled"
+            && (0..DOF).all(|j| (m["joints"][j]["q"].as_f64().unwrap() - REGULAR[j]).abs() < 1e-5)
+    })
+    .await;
+    m.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_line_through_a_singularity_is_refused() {
+    // Straight up (all zeros) the wrist axes line up.
+    let (modbus, _field) = start_fake([0; MAX_JOINTS]).await;
+    let m = Master::start(modbus).await;
+    let (mut c, _) = Client::hello(m.listen, "operator", None).await;
+    c.state("disabled").await;
+    assert_eq!(c.request(1, "enable", json!({})).await["ok"], true);
+    let r = c
+        .request(
+            2,
+            "move_l",
+            json!({"target":{"position":[0.05,0,0.9],"rpy":[0,0,0]}}),
+        )
+        .await;
+    assert_eq!(r["error"]["code"], "singularity", "{r}");
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("0.0 mm from the start"),
+        "{r}"
+    );
+    m.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_jog_runs_while_renewed_and_stops_by_itself_when_not() {
+    let (modbus, field) = start_fake(regular_urad()).await;
+    let m = Master::start(modbus).await;
+    let (mut c, _) = Client::hello(m.listen, "operator", None).await;
+    c.state("disabled").await;
+    assert_eq!(c.request(1, "enable", json!({})).await["ok"], true);
+    let r = c
+        .request(
+            2,
+            "jog",
+            json!({"frame":"joint","axis":0,"speed":0.5,"ttl_ms":0}),
+        )
+        .await;
+    assert_eq!(r["error"]["code"], "bad_request", "{r}");
+
+    let jog = json!({"frame":"base","axis":2,"speed":0.5,"ttl_ms":200});
+    let start = field.lock().unwrap().pos;
+    for id in 3..13 {
+        let r = c.request(id, "jog", jog.clone()).await;
+        assert_eq!(r["ok"], true, "{r}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Still moving after a second: every renewal came within the ttl.
+    let r = c.request(13, "jog", jog.clone()).await;
+    assert_eq!(r["result"]["state"], "moving", "{r}");
+    // No renewal: it decelerates and ends by itself, saying why.
+    let ev = c
+        .until("the jog's end", |m| {
+            m["type"] == "event" && m["message"].as_str().unwrap_or("").contains("ttl")
+        })
+        .await;
+    assert_eq!(ev["state"], "enabled", "{ev}");
+    assert_ne!(field.lock().unwrap().pos, start);
+    m.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_collision_is_a_protective_stop_that_needs_reset() {
+    let (modbus, field) = start_fake(regular_urad()).await;
+    let m = Master::start(modbus).await;
+    let (mut c, _) = Client::hello(m.listen, "operator", None).await;
+    c.state("disabled").await;
+    assert_eq!(c.request(1, "enable", json!({})).await["ok"], true);
+    // The model explains the measured torques: the estimate is near zero.
+    let t = c.state("enabled").await;
+    for j in 0..DOF {
+        assert!(
+            t["joints"][j]["tau_ext"].as_f64().unwrap().abs() < 0.5,
+            "{t}"
+        );
+    }
+    let r = c
+        .request(
+            2,
+            "move_j",
+            json!({"target":[0.5,0.8,0.9,0.2,-0.9,0.4],"speed":0.2}),
+        )
+        .await;
+    assert_eq!(r["ok"], true, "{r}");
+    c.state("moving").await;
+    let n_before = field.lock().unwrap().commands.len();
+    field.lock().unwrap().external[1] = 40.0;
+    let ev = c
+        .until("protective stop", |m| {
+            m["type"] == "event" && m["kind"] == "protective_stop"
+        })
+        .await;
+    let msg = ev["message"].as_str().unwrap();
+    assert!(msg.contains("joint 2") && msg.contains("N·m"), "{ev}");
+    // The event leaves after the cycle's update; its setpoints go out with
+    // the next transaction.
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    {
+        let f = field.lock().unwrap();
+        let after = &f.commands[n_before..];
+        let first_qs = after
+            .iter()
+            .position(|w| w & CommandWord::QUICK_STOP != 0)
+            .expect("a quick stop was written");
+        // The fake answers each transaction with the torques of the one
+        // before: the push is seen in the transaction after it is set, the
+        // estimate crosses within a few filter steps, and the quick stop is
+        // in the next transaction written.
+        assert!(first_qs <= 8, "quick stop after {first_qs} transactions");
+    }
+    let t = c.state("protective_stop").await;
+    assert!(t["joints"][1]["tau_ext"].as_f64().unwrap() > 15.0, "{t}");
+    let r = c
+        .request(3, "move_j", json!({"target":[0.3,0.8,0.9,0.2,-0.9,0.4]}))
+        .await;
+    assert_eq!(r["error"]["code"], "fault", "{r}");
+    field.lock().unwrap().external[1] = 0.0;
+    assert_eq!(c.request(4, "reset", json!({})).await["ok"], true);
+    c.state("disabled").await;
+    m.stop().await;
+}
