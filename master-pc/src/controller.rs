@@ -17,6 +17,9 @@ use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
 use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
 
+/// Bus cycles between two feedback blocks beyond which the observer restarts.
+const OBSERVER_GAP_CYCLES: u16 = 20;
+
 /// What the cycle's Modbus transaction brought back.
 #[derive(Debug, Clone, Copy)]
 pub enum LinkInput<'a> {
@@ -155,8 +158,8 @@ pub struct Controller {
     cartesian: Option<Cartesian>,
     /// The external torque estimator and collision check.
     collision: CollisionDetector,
-    /// Velocity setpoint of the cycle before the last, for the setpoint acceleration.
-    prev_dq: [f64; MAX_JOINTS],
+    /// motion-ctrl's cycle counter in the last feedback, to run the observer on bus cycles.
+    bus_cycle: Option<u16>,
     /// Last measured joint state.
     measured: Measured,
     /// Last good feedback, `None` while the link is down.
@@ -174,11 +177,16 @@ pub struct Controller {
 impl Controller {
     /// A controller in `disconnected` for `assembly` with `planner`'s limits;
     /// `collision_threshold` (N·m) applies to the largest module, the others
-    /// scale by rated torque (see [`thresholds`]).
-    pub fn new(assembly: Arc<Assembly>, planner: Planner, collision_threshold: f64) -> Self {
+    /// scale by rated torque (see [`thresholds`]); `None` estimates the
+    /// external torque without stopping on it.
+    pub fn new(
+        assembly: Arc<Assembly>,
+        planner: Planner,
+        collision_threshold: Option<f64>,
+    ) -> Self {
         let dof = planner.dof();
         let collision = CollisionDetector::new(
-            thresholds(&assembly, collision_threshold),
+            collision_threshold.map_or([f64::INFINITY; MAX_JOINTS], |t| thresholds(&assembly, t)),
             assembly.payload(),
         );
         Self {
@@ -188,7 +196,7 @@ impl Controller {
             planner,
             cartesian: None,
             collision,
-            prev_dq: [0.0; MAX_JOINTS],
+            bus_cycle: None,
             measured: Measured::default(),
             feedback: None,
             exceptions: 0,
@@ -252,27 +260,33 @@ impl Controller {
             }
             LinkInput::Down => {
                 self.feedback = None;
+                self.bus_cycle = None;
+                self.collision.reset();
                 self.exceptions = 0;
                 self.supervisor.link_down();
             }
         }
-        // The feedback answers the setpoints written last cycle: the model
-        // uses that cycle's setpoint velocity and acceleration.
-        let mut ddq = [0.0; MAX_JOINTS];
-        for ((a, v), v0) in ddq.iter_mut().zip(&self.setpoint.dq).zip(&self.prev_dq) {
-            *a = (v - v0) / dt;
-        }
-        self.prev_dq = self.setpoint.dq;
-        if let LinkInput::Feedback(_) = input {
+        if let LinkInput::Feedback(fb) = input {
+            // The observer differentiates positions: it runs on motion-ctrl's
+            // bus cycles, not the master's, which drift and jitter against
+            // them. A block the master reads twice (no new bus cycle) adds
+            // nothing; bus cycles are taken to last one master period.
+            let steps = self.bus_cycle.map_or(1, |last| fb.cycle.wrapping_sub(last));
+            self.bus_cycle = Some(fb.cycle);
+            if steps > OBSERVER_GAP_CYCLES {
+                self.collision.reset();
+            }
+            let hit = if steps == 0 {
+                None
+            } else {
+                self.collision.update(
+                    &self.assembly,
+                    &self.measured.q,
+                    &self.measured.tau,
+                    dt * f64::from(steps.min(OBSERVER_GAP_CYCLES)),
+                )
+            };
             let position_mode = self.supervisor.cyclic();
-            let hit = self.collision.update(
-                &self.assembly,
-                &self.measured.q,
-                &self.measured.tau,
-                &self.setpoint.dq,
-                &ddq,
-                dt,
-            );
             if let Some(c) = hit.filter(|_| position_mode) {
                 self.supervisor.protective_stop(Cause::Collision {
                     joint: c.joint as u8,
@@ -511,7 +525,7 @@ mod tests {
 
     fn controller() -> Controller {
         let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
-        Controller::new(Arc::new(a.clone()), Planner::new(&a), 15.0)
+        Controller::new(Arc::new(a.clone()), Planner::new(&a), Some(15.0))
     }
 
     /// A field level that follows the written setpoints at once.
@@ -520,6 +534,7 @@ mod tests {
             status: StatusWord(StatusWord::BUS_OK),
             joints_found: 6,
             last_sequence: sp.sequence,
+            cycle: sp.sequence,
             ..Default::default()
         };
         // The torque sensors read what holds the arm still: the model's gravity.

@@ -68,11 +68,13 @@ pub struct Config {
     /// How long `enable` waits for every drive to reach Operation enabled, ms.
     #[arg(long, env = "MODARM_MASTER_ENABLE_TIMEOUT_MS", default_value_t = 5000)]
     pub enable_timeout_ms: u64,
-    /// Collision threshold of the largest joint module, N·m: a filtered
-    /// external torque estimate over it is a protective stop. Smaller
-    /// modules get it scaled by their rated torque, at least 2 N·m.
-    #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM", default_value_t = crate::collision::DEFAULT_THRESHOLD_NM)]
-    pub collision_threshold_nm: f64,
+    /// Collision threshold of the largest joint module, N·m (15 is the
+    /// usual choice): a filtered external torque estimate over it is a
+    /// protective stop. Smaller modules get it scaled by their rated torque,
+    /// at least 2 N·m. Unset, the estimate is computed and reported but does
+    /// not stop the arm (see the warning at start).
+    #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM")]
+    pub collision_threshold_nm: Option<f64>,
 }
 
 impl Config {
@@ -87,7 +89,7 @@ impl Config {
             cycle_us: 2000,
             telemetry_hz: 50.0,
             enable_timeout_ms: 5000,
-            collision_threshold_nm: crate::collision::DEFAULT_THRESHOLD_NM,
+            collision_threshold_nm: Some(crate::collision::DEFAULT_THRESHOLD_NM),
         }
     }
 }
@@ -175,10 +177,13 @@ impl MasterPc {
                 why: "give a rate from 0 to 500 Hz (default 50)",
             });
         }
-        if !(config.collision_threshold_nm.is_finite() && config.collision_threshold_nm > 0.0) {
+        if let Some(t) = config
+            .collision_threshold_nm
+            .filter(|t| !(t.is_finite() && *t > 0.0))
+        {
             return Err(Error::Invalid {
                 flag: "--collision-threshold-nm",
-                value: config.collision_threshold_nm.to_string(),
+                value: t.to_string(),
                 why: "give a positive torque in N·m for the largest module (default 15)",
             });
         }
@@ -235,6 +240,9 @@ impl MasterPc {
             dof = self.assembly.dof(),
             "master-pc serving"
         );
+        if self.config.collision_threshold_nm.is_none() {
+            tracing::warn!("collision detection does not stop the arm: no --collision-threshold-nm given; tau_ext is reported in telemetry only");
+        }
         let metrics = Arc::new(Metrics::default());
         let controller = Controller::new(
             self.assembly.clone(),
