@@ -43,7 +43,8 @@ fn console_page_moves_the_arm_in_chromium() {
     text += &String::from_utf8_lossy(&out.stderr);
     assert!(
         out.status.success(),
-        "the browser scenario failed (screenshot {shot}):\n{text}"
+        "the browser scenario failed (screenshot {shot}):\n{text}\nservices' log: {}",
+        System::log_problems(3, 30)
     );
     assert!(text.contains("joints shown"), "{text}");
     sys.stop();

@@ -21,6 +21,15 @@ const browser = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir()
 });
 const fail = async (msg) => {
   console.error(`console test failed: ${msg}`);
+  // What the page showed when it failed: state, link, faults, joints and the log.
+  const seen = await page.evaluate(() => {
+    const text = (sel) => document.querySelector(sel)?.textContent.trim() ?? '(missing)';
+    const joints = [0, 1, 2, 3, 4, 5].map((j) => text(`#joint-${j}`)).join(' | ');
+    const log = [...document.querySelectorAll('#log li')].slice(-12).map((li) => li.textContent.trim());
+    return `state ${text('#state')}; link ${text('#link')}; faults ${text('#faults')}; `
+      + `telemetry ${text('#telemetry-seq')}; joints ${joints}\nlog:\n  ${log.join('\n  ')}`;
+  }).catch((e) => `(page not readable: ${e.message})`);
+  console.error(`the page showed: ${seen}`);
   if (shot) await page.screenshot({ path: shot }).catch(() => {});
   await browser.close();
   process.exit(1);

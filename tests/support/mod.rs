@@ -47,6 +47,16 @@ impl System {
             .env("MODARM_MASTER_TOKEN", TOKEN)
             .env("MODARM_ADMIN_PASSWORD", "e2e-admin")
             .env("RUST_LOG", "info")
+            // The master watchdog trips after 3 frozen cycles by default, and
+            // motion-ctrl's own service test proves that. These tests run four
+            // services beside Chromium on a shared two-core VM where a vCPU can
+            // stall for several milliseconds (measured: Modbus round trips over
+            // 5 ms under load), which is not what they test: they allow 10 cycles
+            // (20 ms) unless the caller sets MODARM_WATCHDOG_CYCLES.
+            .env(
+                "MODARM_WATCHDOG_CYCLES",
+                std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "10".into()),
+            )
             .stdout(Stdio::piped())
             .stderr(log)
             .spawn()
@@ -77,6 +87,19 @@ impl System {
             up,
             ready,
         }
+    }
+
+    /// The warnings and errors the services logged so far (the last `n` of them), for a
+    /// failure message.
+    pub fn log_problems(tag: u8, n: usize) -> String {
+        let path = format!("{}/up-{tag}.log", env!("CARGO_TARGET_TMPDIR"));
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        let lines: Vec<&str> = text
+            .lines()
+            .filter(|l| l.contains("WARN") || l.contains("ERROR"))
+            .collect();
+        let from = lines.len().saturating_sub(n);
+        format!("{path}, last warnings:\n{}", lines[from..].join("\n"))
     }
 
     /// An address from the ready line.
