@@ -20,11 +20,6 @@ use crate::hub::{Counters, Hub};
 use crate::link::Forward;
 use crate::requests::BrowserId;
 
-/// The console page and its assets, built into the binary so it runs from anywhere.
-const INDEX_HTML: &str = include_str!("../web/index.html");
-const APP_JS: &str = include_str!("../web/app.js");
-const STYLE_CSS: &str = include_str!("../web/style.css");
-
 /// WebSocket close code for "policy violation", used when a browser reads too slowly.
 const CLOSE_TOO_SLOW: u16 = 1008;
 /// WebSocket close code for "going away", used on shutdown.
@@ -48,47 +43,12 @@ pub struct AppState {
 /// The console's routes.
 pub fn router(state: AppState) -> Router {
     Router::new()
-        .route("/", get(index))
-        .route("/index.html", get(index))
-        .route("/app.js", get(app_js))
-        .route("/style.css", get(style_css))
         .route("/ws", get(ws))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .route("/api/state", get(api_state))
-        .fallback(not_found)
+        .fallback(crate::assets::serve)
         .with_state(state)
-}
-
-fn asset(content_type: &'static str, body: &'static str) -> Response {
-    (
-        [
-            (header::CONTENT_TYPE, content_type),
-            (header::CACHE_CONTROL, "no-cache"),
-        ],
-        body,
-    )
-        .into_response()
-}
-
-async fn index() -> Response {
-    asset("text/html; charset=utf-8", INDEX_HTML)
-}
-
-async fn app_js() -> Response {
-    asset("text/javascript; charset=utf-8", APP_JS)
-}
-
-async fn style_css() -> Response {
-    asset("text/css; charset=utf-8", STYLE_CSS)
-}
-
-async fn not_found() -> Response {
-    (
-        StatusCode::NOT_FOUND,
-        "no such page; the console is at /, its WebSocket at /ws\n",
-    )
-        .into_response()
 }
 
 async fn healthz(State(app): State<AppState>) -> Response {

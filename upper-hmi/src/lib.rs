@@ -11,6 +11,7 @@
 //! The skeleton console has no login yet (issue 6): every browser that can
 //! reach `--listen` may command the arm.
 
+pub mod assets;
 pub mod console;
 pub mod http;
 pub mod hub;
