@@ -61,33 +61,132 @@ pub struct UpArgs {
     /// Print one JSON line with every address and process id once all are healthy.
     #[arg(long)]
     pub json: bool,
+    /// Where master-pc connects for Modbus, when not straight to motion-ctrl
+    /// (a fault proxy of the scenario runner sits there).
+    #[arg(long, hide = true)]
+    pub master_modbus: Option<String>,
+    /// Where upper-hmi connects to master-pc, when not straight to it.
+    #[arg(long, hide = true)]
+    pub hmi_master: Option<String>,
 }
 
 /// One service to start: its name, subcommand arguments and health URL.
-struct Service {
-    name: &'static str,
-    args: Vec<String>,
-    health: String,
+pub struct Service {
+    /// Its name, as in the ready line.
+    pub name: &'static str,
+    /// The `modarm` subcommand and its flags.
+    pub args: Vec<String>,
+    /// Its health URL.
+    pub health: String,
     /// Which port it owns and the flag that changes it, for the "port in use" error.
     ports: Vec<(u16, &'static str, &'static str)>,
 }
 
 /// A started service.
-struct Running {
-    name: &'static str,
-    child: Child,
+pub struct Running {
+    /// Its name.
+    pub name: &'static str,
+    /// Its process.
+    pub child: Child,
     /// Held open for the child's lifetime; closing it tells the child to stop.
-    stdin: Option<ChildStdin>,
+    pub stdin: Option<ChildStdin>,
 }
 
-fn free_port(host: &str) -> anyhow::Result<u16> {
+/// Starts services as `modarm` subprocesses with the system's secrets, at the
+/// scheduling priority the machine allows.
+pub struct Launcher {
+    exe: std::path::PathBuf,
+    token: String,
+    admin: String,
+    /// `chrt` flags when real-time priority is allowed here.
+    realtime: Option<[String; 2]>,
+    /// `nice` flags when a niceness change is allowed here.
+    niced: Option<[String; 2]>,
+}
+
+impl Launcher {
+    /// Checks what this machine allows and warns about what it does not.
+    pub fn new(args: &UpArgs, token: String, admin: String) -> anyhow::Result<Launcher> {
+        let exe = std::env::current_exe().context("cannot find the modarm executable")?;
+        // The cycles of the services are soft real-time: give them the CPU before
+        // anything else on the machine.
+        let allowed = |program: &str, flags: &[String]| {
+            Command::new(program)
+                .args(flags)
+                .arg("true")
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+        };
+        let rt = ["-f".to_string(), args.rt_priority.to_string()];
+        let nice = ["-n".to_string(), args.nice.to_string()];
+        let realtime = args.rt_priority > 0 && allowed("chrt", &rt);
+        let niced = args.nice != 0 && allowed("nice", &nice);
+        if args.rt_priority > 0 && !realtime {
+            tracing::warn!(
+                rt_priority = args.rt_priority,
+                "cannot give the cyclic services real-time priority (needs root or CAP_SYS_NICE)"
+            );
+        }
+        if args.nice != 0 && !niced {
+            tracing::warn!(
+                nice = args.nice,
+                "cannot change the services' niceness (needs root or CAP_SYS_NICE); they run at normal priority"
+            );
+        }
+        Ok(Launcher {
+            exe,
+            token,
+            admin,
+            realtime: realtime.then_some(rt),
+            niced: niced.then_some(nice),
+        })
+    }
+
+    /// Starts `s`; it stops when the returned [`Running`]'s stdin is dropped.
+    pub fn spawn(&self, s: &Service) -> anyhow::Result<Running> {
+        // `chrt` and `nice` set the policy before exec, so every thread of
+        // the service inherits it.
+        let mut command = match (&self.realtime, &self.niced) {
+            (Some(rt), _) if s.name != "upper-hmi" => {
+                let mut c = Command::new("chrt");
+                c.args(rt).arg(&self.exe);
+                c
+            }
+            (_, Some(nice)) => {
+                let mut c = Command::new("nice");
+                c.args(nice).arg(&self.exe);
+                c
+            }
+            _ => Command::new(&self.exe),
+        };
+        let mut child = command
+            .args(&s.args)
+            .env(SUPERVISED_ENV, "1")
+            .env("MODARM_MASTER_TOKEN", &self.token)
+            .env("MODARM_ADMIN_PASSWORD", &self.admin)
+            .stdin(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("cannot start {}", s.name))?;
+        let stdin = child.stdin.take();
+        Ok(Running {
+            name: s.name,
+            child,
+            stdin,
+        })
+    }
+}
+
+/// A port on `host` that nothing listens on now.
+pub fn free_port(host: &str) -> anyhow::Result<u16> {
     Ok(TcpListener::bind((host, 0))
         .with_context(|| format!("cannot bind {host}:0 to find a free port"))?
         .local_addr()?
         .port())
 }
 
-fn random_hex(bytes: usize) -> anyhow::Result<String> {
+/// `bytes` random bytes from the kernel, as hex.
+pub fn random_hex(bytes: usize) -> anyhow::Result<String> {
     let mut buf = vec![0u8; bytes];
     std::fs::File::open("/dev/urandom")
         .and_then(|mut f| f.read_exact(&mut buf))
@@ -95,8 +194,17 @@ fn random_hex(bytes: usize) -> anyhow::Result<String> {
     Ok(buf.iter().map(|b| format!("{b:02x}")).collect())
 }
 
-fn plan(a: &UpArgs) -> Vec<Service> {
+/// The four services in start order, with the flags that wire them together.
+pub fn plan(a: &UpArgs) -> Vec<Service> {
     let h = &a.host;
+    let master_modbus = a
+        .master_modbus
+        .clone()
+        .unwrap_or_else(|| format!("{h}:{}", a.modbus_port));
+    let hmi_master = a
+        .hmi_master
+        .clone()
+        .unwrap_or_else(|| format!("{h}:{}", a.master_port));
     vec![
         Service {
             name: "drive-sim",
@@ -152,7 +260,7 @@ fn plan(a: &UpArgs) -> Vec<Service> {
                 "--http".into(),
                 format!("{h}:{}", a.master_http_port),
                 "--modbus".into(),
-                format!("{h}:{}", a.modbus_port),
+                master_modbus,
                 "--assembly".into(),
                 a.assembly.clone(),
             ],
@@ -177,7 +285,7 @@ fn plan(a: &UpArgs) -> Vec<Service> {
                 "--listen".into(),
                 format!("{h}:{}", a.hmi_port),
                 "--master".into(),
-                format!("{h}:{}", a.master_port),
+                hmi_master,
                 "--drive-sim".into(),
                 format!("http://{h}:{}", a.sim_port),
             ],
@@ -247,70 +355,17 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
         }
     };
 
-    let exe = std::env::current_exe().context("cannot find the modarm executable")?;
-    // The cycles of the services are soft real-time: give them the CPU before
-    // anything else on the machine.
-    let allowed = |program: &str, flags: &[String]| {
-        Command::new(program)
-            .args(flags)
-            .arg("true")
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success())
-    };
-    let rt = ["-f".to_string(), args.rt_priority.to_string()];
-    let nice = ["-n".to_string(), args.nice.to_string()];
-    let realtime = args.rt_priority > 0 && allowed("chrt", &rt);
-    let niced = args.nice != 0 && allowed("nice", &nice);
-    if args.rt_priority > 0 && !realtime {
-        tracing::warn!(
-            rt_priority = args.rt_priority,
-            "cannot give the cyclic services real-time priority (needs root or CAP_SYS_NICE)"
-        );
-    }
-    if args.nice != 0 && !niced {
-        tracing::warn!(
-            nice = args.nice,
-            "cannot change the services' niceness (needs root or CAP_SYS_NICE); they run at normal priority"
-        );
-    }
+    let launcher = Launcher::new(&args, token, admin)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     let mut running: Vec<Running> = Vec::new();
     let started = (|| -> anyhow::Result<()> {
         for s in &services {
-            // `chrt` and `nice` set the policy before exec, so every thread of
-            // the service inherits it.
-            let mut command = if realtime && s.name != "upper-hmi" {
-                let mut c = Command::new("chrt");
-                c.args(&rt).arg(&exe);
-                c
-            } else if niced {
-                let mut c = Command::new("nice");
-                c.args(&nice).arg(&exe);
-                c
-            } else {
-                Command::new(&exe)
-            };
-            let child = command
-                .args(&s.args)
-                .env(SUPERVISED_ENV, "1")
-                .env("MODARM_MASTER_TOKEN", &token)
-                .env("MODARM_ADMIN_PASSWORD", &admin)
-                .stdin(Stdio::piped())
-                .spawn()
-                .with_context(|| format!("cannot start {}", s.name))?;
-            let mut r = Running {
-                name: s.name,
-                stdin: None,
-                child,
-            };
-            r.stdin = r.child.stdin.take();
-            running.push(r);
+            running.push(launcher.spawn(s)?);
             wait_healthy(
                 s,
-                running.last_mut().expect("just pushed"),
+                &mut running.last_mut().expect("just pushed").child,
                 args.start_timeout,
             )?;
             tracing::info!(service = s.name, "healthy");
@@ -362,10 +417,11 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
     outcome
 }
 
-fn wait_healthy(s: &Service, r: &mut Running, timeout_s: f64) -> anyhow::Result<()> {
+/// Waits until `s` answers its health probe; fails when its process `child` exits first.
+pub fn wait_healthy(s: &Service, child: &mut Child, timeout_s: f64) -> anyhow::Result<()> {
     let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
     loop {
-        if let Some(status) = r.child.try_wait()? {
+        if let Some(status) = child.try_wait()? {
             bail!(
                 "{} exited during start-up ({status}); see its log above",
                 s.name
@@ -412,7 +468,7 @@ async fn watch(running: &mut [Running]) -> anyhow::Result<()> {
 }
 
 /// Stops every service, last started first: closes its stdin, then kills it after 5 s.
-fn stop_all(running: &mut Vec<Running>) {
+pub fn stop_all(running: &mut Vec<Running>) {
     while let Some(mut r) = running.pop() {
         drop(r.stdin.take());
         let deadline = Instant::now() + Duration::from_secs(5);
