@@ -68,6 +68,10 @@ pub struct UpArgs {
     /// Where upper-hmi connects to master-pc, when not straight to it.
     #[arg(long, hide = true)]
     pub hmi_master: Option<String>,
+    /// The console's data directory (its SQLite database of users, programs and
+    /// the audit log). Unset: a new directory under the system's temp dir, printed at start.
+    #[arg(long, env = "MODARM_HMI_DATA")]
+    pub hmi_data: Option<std::path::PathBuf>,
 }
 
 /// One service to start: its name, subcommand arguments and health URL.
@@ -286,9 +290,16 @@ pub fn plan(a: &UpArgs) -> Vec<Service> {
                 format!("{h}:{}", a.hmi_port),
                 "--master".into(),
                 hmi_master,
-                "--drive-sim".into(),
+                "--sim-url".into(),
                 format!("http://{h}:{}", a.sim_port),
-            ],
+            ]
+            .into_iter()
+            .chain(
+                a.hmi_data
+                    .iter()
+                    .flat_map(|d| ["--data-dir".to_string(), d.display().to_string()]),
+            )
+            .collect(),
             health: format!("http://{h}:{}/healthz", a.hmi_port),
             ports: vec![(
                 a.hmi_port,
@@ -322,6 +333,20 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
                 *port = free_port(&host)?;
             }
         }
+    }
+    if args.hmi_data.is_none() {
+        let dir = std::env::temp_dir().join(format!(
+            "modarm-up-{}-{}/upper-hmi",
+            std::process::id(),
+            random_hex(4)?
+        ));
+        std::fs::create_dir_all(&dir).with_context(|| {
+            format!(
+                "cannot create the console's data directory {}",
+                dir.display()
+            )
+        })?;
+        args.hmi_data = Some(dir);
     }
     let services = plan(&args);
     // Refuse to start anything if a port is taken: a half-started system is worse than none.
@@ -394,12 +419,19 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
                 "motion_http": format!("http://{}:{}", args.host, args.motion_http_port),
                 "drive_sim": format!("http://{}:{}", args.host, args.sim_port),
                 "can": args.can,
+                "hmi_data": args.hmi_data.as_ref().map(|d| d.display().to_string()),
                 "processes": pids,
             })
         );
     } else {
         println!("modarm is up: {} with {}", args.assembly, args.can);
-        println!("  console      {url}");
+        println!("  console      {url} (log in as admin with MODARM_ADMIN_PASSWORD)");
+        if let Some(d) = &args.hmi_data {
+            println!(
+                "  console data {} (users, programs, audit log)",
+                d.display()
+            );
+        }
         println!("  master-pc    {}:{}", args.host, args.master_port);
         println!("  motion-ctrl  Modbus {}:{}", args.host, args.modbus_port);
         println!(

@@ -1,5 +1,6 @@
-//! End to end in a real browser: Debian's Chromium, driven by playwright-core, enables the arm
-//! from the console page, sends a MoveJ in degrees and sees the joint readouts arrive.
+//! End to end in a real browser: Debian's Chromium, driven by playwright-core, logs in at the
+//! console's login page (a wrong password first), enables the arm, sends a MoveJ in degrees and
+//! sees the joint readouts arrive.
 
 mod support;
 
@@ -23,6 +24,8 @@ fn console_page_moves_the_arm_in_chromium() {
     let mut node = Command::new("node")
         .arg(format!("{dir}/console.mjs"))
         .arg(&shot)
+        .env("MODARM_CONSOLE_USER", "admin")
+        .env("MODARM_CONSOLE_PASSWORD", support::ADMIN_PASSWORD)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -46,6 +49,8 @@ fn console_page_moves_the_arm_in_chromium() {
         "the browser scenario failed (screenshot {shot}):\n{text}\nservices' log: {}",
         System::log_problems(3, 30)
     );
+    assert!(text.contains("wrong password refused"), "{text}");
+    assert!(text.contains("logged in as admin"), "{text}");
     assert!(text.contains("joints shown"), "{text}");
     sys.stop();
 }

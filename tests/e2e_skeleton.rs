@@ -80,9 +80,9 @@ fn move_j_reaches_the_target_through_every_tier() {
         );
     }
 
-    // The console relays the same telemetry to a browser over its WebSocket.
-    let ws_url = sys.addr("console").replace("http://", "ws://") + "ws";
-    let (mut ws, _) = tokio_tungstenite::tungstenite::connect(ws_url.as_str()).expect("websocket");
+    // The console relays the same telemetry to a logged-in browser over its WebSocket.
+    let cookie = support::console_login(&sys.addr("console"), "admin", support::ADMIN_PASSWORD);
+    let mut ws = support::console_ws(&sys.addr("console"), &cookie);
     let mut seen = None;
     for _ in 0..200 {
         let msg = ws.read().expect("websocket message");

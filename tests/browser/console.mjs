@@ -1,5 +1,8 @@
-// Drives the console in real Chromium: enable, MoveJ in degrees, and watch the readouts arrive.
-// Usage: node console.mjs SCREENSHOT_PATH, then the console's URL as one line on stdin.
+// Drives the console in real Chromium: log in (a wrong password first), enable, MoveJ in
+// degrees, and watch the readouts arrive.
+// Usage: node console.mjs SCREENSHOT_PATH, then the console's URL as one line on stdin;
+// MODARM_CONSOLE_USER and MODARM_CONSOLE_PASSWORD name the login (default admin and
+// the tests' MODARM_ADMIN_PASSWORD).
 //
 // Chromium is started before the URL is read, so that its start-up (a second of
 // both cores) is over before the control system under test is started.
@@ -11,6 +14,8 @@ import { createInterface } from 'node:readline';
 
 const [shot] = process.argv.slice(2);
 const target = [20, -60, 45, 10, 30, -15];
+const user = process.env.MODARM_CONSOLE_USER || 'admin';
+const password = process.env.MODARM_CONSOLE_PASSWORD || process.env.MODARM_ADMIN_PASSWORD || '';
 
 const browser = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'modarm-chromium-')), {
   executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
@@ -43,7 +48,18 @@ const url = (await lines[Symbol.asyncIterator]().next()).value?.trim();
 lines.close();
 if (!url) await fail('no console URL on stdin');
 try {
+  // Not logged in: the console sends the browser to its login page.
   await page.goto(url);
+  await page.waitForURL(/\/login$/, { timeout: 10000 });
+  await page.fill('#login-user', user);
+  await page.fill('#login-password', `${password}-wrong`);
+  await page.click('#btn-login');
+  await page.waitForFunction(() => document.querySelector('#login-error')?.textContent.includes('wrong'), null, { timeout: 10000 });
+  console.log(`wrong password refused: ${(await page.textContent('#login-error')).trim()}`);
+  await page.fill('#login-password', password);
+  await page.click('#btn-login');
+  await page.waitForURL((u) => u.pathname === '/', { timeout: 10000 });
+  console.log(`logged in as ${user}`);
   await page.waitForFunction(() => document.querySelector('#state')?.textContent.trim().toLowerCase() === 'disabled', null, { timeout: 20000 });
   await page.click('#btn-enable');
   await page.waitForFunction(() => document.querySelector('#state')?.textContent.trim().toLowerCase() === 'enabled', null, { timeout: 15000 });

@@ -12,6 +12,8 @@ use serde_json::{json, Value};
 
 /// The token every end-to-end test uses.
 pub const TOKEN: &str = "e2e-token-1f2e";
+/// The console's first administrator's password in every end-to-end test.
+pub const ADMIN_PASSWORD: &str = "e2e-admin";
 
 /// One system at a time per test binary: four 500 Hz services per system on a
 /// two-core machine are load enough, and the tests measure the system, not the machine.
@@ -45,7 +47,7 @@ impl System {
                 &format!("udp://{group}:{port}"),
             ])
             .env("MODARM_MASTER_TOKEN", TOKEN)
-            .env("MODARM_ADMIN_PASSWORD", "e2e-admin")
+            .env("MODARM_ADMIN_PASSWORD", ADMIN_PASSWORD)
             .env("RUST_LOG", "info")
             // The master watchdog trips after 3 frozen cycles by default, and
             // motion-ctrl's own service test proves that. These tests run four
@@ -258,6 +260,47 @@ impl Link {
             );
         }
     }
+}
+
+/// Logs in to the console at `console` (its `http://host:port/` URL) and returns
+/// the `Cookie` header value of the session.
+pub fn console_login(console: &str, user: &str, password: &str) -> String {
+    let url = format!("{}/api/login", console.trim_end_matches('/'));
+    let resp = ureq::post(&url)
+        .header("Content-Type", "application/json")
+        .send(json!({"user": user, "password": password}).to_string())
+        .unwrap_or_else(|e| panic!("POST {url} as {user}: {e}"));
+    let set = resp
+        .headers()
+        .get("set-cookie")
+        .and_then(|v| v.to_str().ok())
+        .expect("a login sets the session cookie")
+        .to_string();
+    set.split(';')
+        .next()
+        .expect("name=value")
+        .trim()
+        .to_string()
+}
+
+/// Opens the console's WebSocket at `console` as a logged-in browser from the console's own origin.
+pub fn console_ws(
+    console: &str,
+    cookie: &str,
+) -> tokio_tungstenite::tungstenite::WebSocket<
+    tokio_tungstenite::tungstenite::stream::MaybeTlsStream<TcpStream>,
+> {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let base = console.trim_end_matches('/');
+    let mut req = (base.replace("http://", "ws://") + "/ws")
+        .into_client_request()
+        .expect("a ws URL");
+    req.headers_mut()
+        .insert("Cookie", cookie.parse().expect("a cookie header"));
+    req.headers_mut()
+        .insert("Origin", base.parse().expect("an origin header"));
+    let (ws, _) = tokio_tungstenite::tungstenite::connect(req).expect("the console's websocket");
+    ws
 }
 
 /// Joint positions of a telemetry message, rad.

@@ -14,6 +14,7 @@ use proto::hmi::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::auth::ConsoleRole;
 use crate::requests::BrowserId;
 
 /// What the console sends a browser.
@@ -39,6 +40,12 @@ pub struct ConsoleWelcome {
     pub server: String,
     /// This browser's connection number, for logs.
     pub browser: BrowserId,
+    /// The console user this browser is logged in as.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub user: Option<String>,
+    /// That user's role: a viewer's state-changing requests are refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub role: Option<ConsoleRole>,
     /// The assembly master-pc runs; `null` until the link has been up once.
     pub assembly: Option<AssemblyInfo>,
     /// The master link now.

@@ -1,13 +1,13 @@
-//! The HTTP side: the console page and its assets, `/ws` browser sessions, `/healthz`, `/metrics`, `/api/state`.
+//! The HTTP side: routes, the login page, `/ws` browser sessions, `/healthz`, `/metrics`, `/api/state`.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
-use axum::http::{header, StatusCode};
-use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::http::{header, HeaderMap, StatusCode, Uri};
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
 use axum::{Json, Router};
 use futures::{SinkExt, StreamExt};
 use proto::health::Health;
@@ -15,10 +15,16 @@ use proto::metrics::{Exposition, CONTENT_TYPE};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
+use crate::api::{self, ApiError};
+use crate::auth::{self, LoginLimiter, SessionInfo, Sessions};
 use crate::console::{self, ConsoleMessage};
 use crate::hub::{Counters, Hub};
 use crate::link::Forward;
-use crate::requests::BrowserId;
+use crate::requests::{BrowserId, CommandAudit};
+use crate::store::{AuditLog, Store};
+
+/// The built-in login page (served by upper-hmi itself, not by the browser app).
+const LOGIN_HTML: &str = include_str!("login.html");
 
 /// WebSocket close code for "policy violation", used when a browser reads too slowly.
 const CLOSE_TOO_SLOW: u16 = 1008;
@@ -38,17 +44,88 @@ pub struct AppState {
     pub done: mpsc::Sender<()>,
     /// The address served, for `/healthz`.
     pub listen: SocketAddr,
+    /// Users, sessions, records and the simulator.
+    pub console: Arc<ConsoleState>,
+}
+
+/// What the console keeps besides the relay: who is logged in, what is stored, where the simulator is.
+#[derive(Debug)]
+pub struct ConsoleState {
+    /// Users, audit log and programs.
+    pub store: Store,
+    /// The audit log's writer.
+    pub audit: AuditLog,
+    /// Logged-in browsers.
+    pub sessions: Sessions,
+    /// Failed logins per address.
+    pub limiter: LoginLimiter,
+    /// drive-sim's control API, when the bus is simulated.
+    pub sim_url: Option<String>,
 }
 
 /// The console's routes.
 pub fn router(state: AppState) -> Router {
     Router::new()
+        .route("/", get(index))
+        .route("/index.html", get(index))
+        .route("/login", get(login_page))
+        .route("/api/login", post(api::login))
+        .route("/api/logout", post(api::logout))
+        .route("/api/me", get(api::me))
+        .route("/api/audit", get(api::audit_log))
+        .route("/api/users", get(api::users).post(api::create_user))
+        .route(
+            "/api/users/{name}",
+            axum::routing::put(api::update_user).delete(api::delete_user),
+        )
         .route("/ws", get(ws))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .route("/api/state", get(api_state))
         .fallback(crate::assets::serve)
         .with_state(state)
+}
+
+/// The console page for a logged-in browser; anyone else is sent to `/login`.
+async fn index(State(app): State<AppState>, headers: HeaderMap, uri: Uri) -> Response {
+    match api::session(&app, &headers) {
+        Ok(_) => crate::assets::serve(uri).await,
+        Err(_) => Redirect::to("/login").into_response(),
+    }
+}
+
+async fn login_page() -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        LOGIN_HTML,
+    )
+        .into_response()
+}
+
+/// Whether the request's `Origin` names the host it was sent to (a page of this console).
+fn same_origin(headers: &HeaderMap) -> Result<(), String> {
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .ok_or("the request has no Host header")?;
+    let origin = headers
+        .get(header::ORIGIN)
+        .and_then(|h| h.to_str().ok())
+        .ok_or("the WebSocket request has no Origin header; a browser sends one, a script must send Origin: http://<the console's host:port>")?;
+    let origin_host = origin
+        .strip_prefix("http://")
+        .or_else(|| origin.strip_prefix("https://"))
+        .unwrap_or("");
+    if origin_host.eq_ignore_ascii_case(host) {
+        Ok(())
+    } else {
+        Err(format!(
+            "Origin {origin} is not this console (Host {host}); open the console's own page to connect"
+        ))
+    }
 }
 
 async fn healthz(State(app): State<AppState>) -> Response {
@@ -151,30 +228,43 @@ async fn api_state(State(app): State<AppState>) -> Response {
             t.as_str().to_string(),
         )
             .into_response(),
-        None => (
+        None => ApiError::new(
             StatusCode::SERVICE_UNAVAILABLE,
-            Json(serde_json::json!({
-                "error": format!(
-                    "no telemetry from master-pc yet ({}); try again when the link is up",
-                    app.hub.link().detail
-                )
-            })),
+            "unavailable",
+            format!(
+                "no telemetry from master-pc yet ({}); try again when the link is up",
+                app.hub.link().detail
+            ),
         )
-            .into_response(),
+        .into_response(),
     }
 }
 
-async fn ws(State(app): State<AppState>, upgrade: WebSocketUpgrade) -> Response {
+async fn ws(
+    State(app): State<AppState>,
+    headers: HeaderMap,
+    upgrade: WebSocketUpgrade,
+) -> Response {
+    let Some(token) = api::token(&headers).map(str::to_string) else {
+        return ApiError::unauthorized().into_response();
+    };
+    let Ok(who) = api::session(&app, &headers) else {
+        return ApiError::unauthorized().into_response();
+    };
+    if let Err(why) = same_origin(&headers) {
+        tracing::warn!(user = %who.user, "WebSocket refused: {why}");
+        return ApiError::new(StatusCode::FORBIDDEN, "forbidden", why).into_response();
+    }
     upgrade
         .max_message_size(proto::hmi::MAX_LINE_BYTES)
-        .on_upgrade(move |socket| browser_session(app, socket))
+        .on_upgrade(move |socket| browser_session(app, socket, token, who))
 }
 
 /// One browser: writes its outbox, reads its requests, until either side ends or shutdown.
-async fn browser_session(app: AppState, socket: WebSocket) {
+async fn browser_session(app: AppState, socket: WebSocket, token: String, who: SessionInfo) {
     let _done = app.done.clone();
-    let (id, slot) = app.hub.attach();
-    tracing::info!(browser = id, "browser connected");
+    let (id, slot) = app.hub.attach(Some(&who));
+    tracing::info!(browser = id, user = %who.user, role = who.role.as_str(), "browser connected");
     let (mut sink, mut stream) = socket.split();
 
     let writer = async {
@@ -212,7 +302,7 @@ async fn browser_session(app: AppState, socket: WebSocket) {
     let reader = async {
         while let Some(msg) = stream.next().await {
             match msg {
-                Ok(Message::Text(text)) => on_text(&app, id, text.as_str()).await,
+                Ok(Message::Text(text)) => on_text(&app, id, &token, text.as_str()).await,
                 Ok(Message::Binary(_)) => {
                     refuse(&app, id, console::binary_refused());
                 }
@@ -232,27 +322,78 @@ async fn browser_session(app: AppState, socket: WebSocket) {
     tracing::info!(browser = id, "browser session ended: {why}");
 }
 
-/// Handles one text message from a browser.
-async fn on_text(app: &AppState, browser: BrowserId, text: &str) {
+/// Handles one text message from a browser logged in with `token`.
+async fn on_text(app: &AppState, browser: BrowserId, token: &str, text: &str) {
+    // The session is looked up for every request, so that a logout, a deleted
+    // user or a changed role takes effect on sockets already open.
+    let who = app.console.sessions.get(token, std::time::Instant::now());
     match console::parse_browser_text(text) {
         Ok(request) => {
-            if let Err(mpsc::error::SendError(f)) =
-                app.forward.send(Forward { browser, request }).await
+            let ticket = CommandAudit {
+                user: who
+                    .as_ref()
+                    .map(|w| w.user.clone())
+                    .unwrap_or_else(|| "(session ended)".to_string()),
+                time: api::now_s(),
+                op: request.op.clone(),
+                args: request.args.clone(),
+            };
+            let refusal = match &who {
+                None => Some(
+                    "your session has ended (logged out, expired or the user was removed); log in again at /login".to_string(),
+                ),
+                Some(w) if !w.role.can_operate() && auth::op_changes_state(&request.op) => Some(format!(
+                    "{} is a viewer: {} changes the arm's state and needs an operator; only {} are open to viewers",
+                    w.user,
+                    request.op,
+                    auth::READ_ONLY_OPS.join(", ")
+                )),
+                Some(_) => None,
+            };
+            if let Some(message) = refusal {
+                let r = proto::hmi::Response::err(
+                    Some(request.id),
+                    proto::hmi::ErrorBody::new(proto::hmi::ErrorCode::Unauthorized, message),
+                );
+                app.hub.settle(Some(ticket), &r);
+                refuse(app, browser, r);
+                return;
+            }
+            if let Err(mpsc::error::SendError(f)) = app
+                .forward
+                .send(Forward {
+                    browser,
+                    request,
+                    audit: Some(ticket),
+                })
+                .await
             {
                 // The link task stops only on shutdown; the request was never sent.
-                app.hub.send_to(
-                    browser,
-                    &ConsoleMessage::Response(proto::hmi::Response::err(
-                        Some(f.request.id),
-                        proto::hmi::ErrorBody::new(
-                            proto::hmi::ErrorCode::Unavailable,
-                            "the request was not sent: upper-hmi is shutting down",
-                        ),
-                    )),
+                let r = proto::hmi::Response::err(
+                    Some(f.request.id),
+                    proto::hmi::ErrorBody::new(
+                        proto::hmi::ErrorCode::Unavailable,
+                        "the request was not sent: upper-hmi is shutting down",
+                    ),
                 );
+                app.hub.settle(f.audit, &r);
+                app.hub.send_to(browser, &ConsoleMessage::Response(r));
             }
         }
-        Err(response) => refuse(app, browser, response),
+        Err(response) => {
+            if let Some(w) = &who {
+                app.hub.settle(
+                    Some(CommandAudit {
+                        user: w.user.clone(),
+                        time: api::now_s(),
+                        op: "(malformed)".into(),
+                        args: serde_json::Value::String(text.chars().take(512).collect()),
+                    }),
+                    &response,
+                );
+            }
+            refuse(app, browser, response)
+        }
     }
 }
 

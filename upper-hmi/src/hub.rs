@@ -11,9 +11,11 @@ use axum::extract::ws::Utf8Bytes;
 use proto::hmi::AssemblyInfo;
 use tokio::sync::Notify;
 
+use crate::auth::SessionInfo;
 use crate::console::{ConsoleMessage, ConsoleWelcome, LinkState};
 use crate::outbox::Outbox;
-use crate::requests::BrowserId;
+use crate::requests::{BrowserId, CommandAudit};
+use crate::store::{AuditEntry, AuditLog};
 
 /// Ordered messages a browser may have waiting before it counts as too slow.
 pub const OUTBOX_CAPACITY: usize = 256;
@@ -115,6 +117,8 @@ pub struct Hub {
     /// Browsers connected now, watched by the master link: the console asks for
     /// the operator role only while someone is at it.
     occupancy: tokio::sync::watch::Sender<usize>,
+    /// Where completed browser commands are recorded; `None` in unit tests.
+    audit: Option<AuditLog>,
 }
 
 impl Hub {
@@ -133,7 +137,45 @@ impl Hub {
             latest_telemetry: Mutex::new(None),
             counters: Counters::default(),
             occupancy: tokio::sync::watch::Sender::new(0),
+            audit: None,
         }
+    }
+
+    /// The same hub, recording every completed browser command in `audit`.
+    pub fn with_audit(mut self, audit: AuditLog) -> Self {
+        self.audit = Some(audit);
+        self
+    }
+
+    /// Records a browser command's outcome in the audit log.
+    pub fn settle(&self, ticket: Option<CommandAudit>, response: &proto::hmi::Response) {
+        let (Some(t), Some(log)) = (ticket, &self.audit) else {
+            return;
+        };
+        let (ok, outcome) = match &response.error {
+            None => (true, "ok".to_string()),
+            Some(e) => (
+                false,
+                format!(
+                    "{}: {}",
+                    serde_json::to_value(e.code)
+                        .ok()
+                        .and_then(|v| v.as_str().map(str::to_string))
+                        .unwrap_or_default(),
+                    e.message
+                ),
+            ),
+        };
+        log.record(AuditEntry {
+            id: None,
+            time: t.time,
+            user: Some(t.user),
+            kind: "command".into(),
+            op: Some(t.op),
+            args: Some(t.args),
+            outcome,
+            ok,
+        });
     }
 
     /// A receiver that sees the number of browsers change.
@@ -141,8 +183,8 @@ impl Hub {
         self.occupancy.subscribe()
     }
 
-    /// Registers a browser; its outbox already holds the welcome and the latest telemetry.
-    pub fn attach(&self) -> (BrowserId, Arc<BrowserSlot>) {
+    /// Registers a browser logged in as `who`; its outbox already holds the welcome and the latest telemetry.
+    pub fn attach(&self, who: Option<&SessionInfo>) -> (BrowserId, Arc<BrowserSlot>) {
         let id = self.next_browser.fetch_add(1, Ordering::Relaxed);
         let slot = Arc::new(BrowserSlot {
             outbox: Mutex::new(Outbox::new(OUTBOX_CAPACITY)),
@@ -156,6 +198,8 @@ impl Hub {
         let welcome = ConsoleMessage::Welcome(ConsoleWelcome {
             server: format!("upper-hmi {}", env!("CARGO_PKG_VERSION")),
             browser: id,
+            user: who.map(|w| w.user.clone()),
+            role: who.map(|w| w.role),
             assembly: lock(&self.assembly).clone(),
             link,
         });
@@ -232,6 +276,11 @@ impl Hub {
         self.broadcast(&ConsoleMessage::Link(state));
     }
 
+    /// The assembly from master-pc's last welcome.
+    pub fn assembly(&self) -> Option<AssemblyInfo> {
+        lock(&self.assembly).clone()
+    }
+
     /// The link state now (without the assembly).
     pub fn link(&self) -> LinkState {
         lock(&self.link).clone()
@@ -287,15 +336,15 @@ mod tests {
     #[test]
     fn a_new_browser_gets_the_welcome_first() {
         let hub = Hub::new("127.0.0.1:7100");
-        let (_, slot) = hub.attach();
+        let (_, slot) = hub.attach(None);
         assert_eq!(kinds(&slot), vec!["welcome"]);
     }
 
     #[test]
     fn a_message_for_one_browser_reaches_only_that_browser() {
         let hub = Hub::new("m:1");
-        let (a, sa) = hub.attach();
-        let (_, sb) = hub.attach();
+        let (a, sa) = hub.attach(None);
+        let (_, sb) = hub.attach(None);
         kinds(&sa);
         kinds(&sb);
         let msg = ConsoleMessage::Link(hub.link());
@@ -319,8 +368,8 @@ mod tests {
     #[test]
     fn telemetry_goes_to_every_browser_and_is_forgotten_when_the_link_drops() {
         let hub = Hub::new("m:1");
-        let (_, sa) = hub.attach();
-        let (_, sb) = hub.attach();
+        let (_, sa) = hub.attach(None);
+        let (_, sb) = hub.attach(None);
         kinds(&sa);
         kinds(&sb);
         let t: ConsoleMessage = serde_json::from_value(serde_json::json!({
@@ -338,7 +387,7 @@ mod tests {
         assert!(hub.latest_telemetry().is_none());
         assert_eq!(kinds(&sa), vec!["link"]);
         // A browser that arrives now gets no stale sample.
-        let (_, sc) = hub.attach();
+        let (_, sc) = hub.attach(None);
         assert_eq!(kinds(&sc), vec!["welcome"]);
     }
 }

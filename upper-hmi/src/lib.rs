@@ -8,19 +8,24 @@
 //! drive-sim directly; everything it does goes through this crate's one
 //! upstream link, with its request ids rewritten so browsers cannot collide.
 //!
-//! The skeleton console has no login yet (issue 6): every browser that can
-//! reach `--listen` may command the arm.
+//! Every browser logs in ([`auth`], [`api`]): users, the audit log and
+//! programs live in SQLite under `--data-dir` ([`store`]); a viewer sees
+//! everything and commands nothing.
 
+pub mod api;
 pub mod assets;
+pub mod auth;
 pub mod console;
 pub mod http;
 pub mod hub;
 pub mod link;
 pub mod outbox;
 pub mod requests;
+pub mod store;
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::str::FromStr;
 use std::sync::Arc;
 
@@ -43,24 +48,58 @@ pub struct Config {
     /// The token master-pc expects in `hello`.
     #[arg(long, env = "MODARM_MASTER_TOKEN", hide_env_values = true)]
     pub token: MasterToken,
-    /// drive-sim's control API, for the simulator panel (issue 6); not contacted yet.
-    #[arg(
-        long,
-        env = "MODARM_DRIVE_SIM_URL",
-        default_value = "http://127.0.0.1:7300"
-    )]
-    pub drive_sim: String,
+    /// drive-sim's control API (e.g. http://127.0.0.1:7300) for the simulator
+    /// panel; unset when the bus is real, and the panel's calls answer 404.
+    #[arg(long = "sim-url", visible_alias = "drive-sim", env = "MODARM_SIM_URL")]
+    pub sim_url: Option<String>,
+    /// Directory of the console's SQLite database (users, audit log, programs).
+    /// Unset: a new temporary directory, so nothing outlives the process.
+    #[arg(long, env = "MODARM_HMI_DATA")]
+    pub data_dir: Option<PathBuf>,
+    /// The password of the first administrator, `admin`, created when the
+    /// database has no administrator (DESIGN.md §5); ignored otherwise.
+    #[arg(long, env = "MODARM_ADMIN_PASSWORD", hide_env_values = true)]
+    pub admin_password: Option<AdminPassword>,
 }
 
 impl Config {
-    /// A configuration for tests: an ephemeral port on loopback, the given master and token.
+    /// A configuration for tests: an ephemeral port on loopback, the given master and token,
+    /// a fresh data directory and the administrator password [`Config::TEST_ADMIN_PASSWORD`].
     pub fn for_test(master: impl Into<String>, token: &str) -> Config {
+        let dir = std::env::temp_dir().join(format!(
+            "modarm-hmi-test-{}-{}",
+            std::process::id(),
+            &auth::random_token()[..12]
+        ));
         Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 0)),
             master: master.into(),
             token: MasterToken(token.to_string()),
-            drive_sim: "http://127.0.0.1:7300".to_string(),
+            sim_url: None,
+            data_dir: Some(dir),
+            admin_password: Some(AdminPassword(Self::TEST_ADMIN_PASSWORD.to_string())),
         }
+    }
+
+    /// The first administrator's password in [`Config::for_test`].
+    pub const TEST_ADMIN_PASSWORD: &'static str = "test-admin-pw";
+}
+
+/// The first administrator's password; its `Debug` does not print it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct AdminPassword(pub String);
+
+impl std::fmt::Debug for AdminPassword {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("AdminPassword(<redacted>)")
+    }
+}
+
+impl FromStr for AdminPassword {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(AdminPassword(s.to_string()))
     }
 }
 
@@ -117,6 +156,18 @@ pub enum Error {
         /// The value given.
         addr: String,
     },
+    /// The database could not be opened or read.
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    /// No administrator exists and none can be created.
+    #[error("the console has no administrator yet: set MODARM_ADMIN_PASSWORD (or --admin-password) to the first administrator's password; `modarm up` generates one")]
+    NoAdmin,
+    /// `--sim-url` is not an http URL.
+    #[error("simulator URL {url:?} is not http://host:port; set --sim-url or MODARM_SIM_URL, e.g. http://127.0.0.1:7300")]
+    SimUrl {
+        /// The value given.
+        url: String,
+    },
     /// The HTTP server failed while serving.
     #[error("upper-hmi http server on {addr} failed: {source}; restart the console")]
     Serve {
@@ -144,6 +195,8 @@ pub struct Server {
     local_addr: SocketAddr,
     /// The validated configuration.
     config: Config,
+    /// The opened database.
+    store: store::Store,
 }
 
 impl Server {
@@ -157,6 +210,29 @@ impl Server {
                 addr: config.master.clone(),
             });
         }
+        if let Some(url) = &config.sim_url {
+            let rest = url.strip_prefix("http://").unwrap_or("");
+            if !is_host_port(rest.trim_end_matches('/')) {
+                return Err(Error::SimUrl { url: url.clone() });
+            }
+        }
+        let data_dir = match &config.data_dir {
+            Some(d) => d.clone(),
+            None => {
+                let d = std::env::temp_dir().join(format!(
+                    "modarm-hmi-{}-{}",
+                    std::process::id(),
+                    &auth::random_token()[..8]
+                ));
+                tracing::warn!(
+                    dir = %d.display(),
+                    "no --data-dir / MODARM_HMI_DATA: users, programs and the audit log go to a temporary directory"
+                );
+                d
+            }
+        };
+        let store = store::Store::open(&data_dir)?;
+        ensure_admin(&store, config.admin_password.as_ref())?;
         let listener = TcpListener::bind(config.listen)
             .await
             .map_err(|source| Error::Listen {
@@ -171,6 +247,7 @@ impl Server {
             listener,
             local_addr,
             config,
+            store,
         })
     }
 
@@ -188,9 +265,11 @@ impl Server {
             listener,
             local_addr,
             config,
+            store,
         } = self;
         let cancel = CancellationToken::new();
-        let hub = Arc::new(Hub::new(&config.master));
+        let audit = store::AuditLog::start(store.clone());
+        let hub = Arc::new(Hub::new(&config.master).with_audit(audit.clone()));
         // Every task holds a clone of `done`; when the last one is dropped,
         // `all_done.recv()` returns None and shutdown is complete (mini-redis).
         let (done, mut all_done) = mpsc::channel::<()>(1);
@@ -218,12 +297,23 @@ impl Server {
             cancel: cancel.clone(),
             done: done.clone(),
             listen: local_addr,
+            console: Arc::new(http::ConsoleState {
+                store: store.clone(),
+                audit,
+                sessions: auth::Sessions::default(),
+                limiter: auth::LoginLimiter::default(),
+                sim_url: config
+                    .sim_url
+                    .as_ref()
+                    .map(|u| u.trim_end_matches('/').to_string()),
+            }),
         });
         tracing::info!(
             listen = %local_addr,
             master = %config.master,
-            drive_sim = %config.drive_sim,
-            "upper-hmi serving the console on http://{local_addr}/ (no login in this version)"
+            sim = ?config.sim_url,
+            data = %store.path().display(),
+            "upper-hmi serving the console on http://{local_addr}/ (log in at /login)"
         );
 
         let stop = cancel.clone();
@@ -231,9 +321,12 @@ impl Server {
             shutdown.await;
             stop.cancel();
         });
-        let served = axum::serve(listener, app)
-            .with_graceful_shutdown(cancel.clone().cancelled_owned())
-            .await;
+        let served = axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(cancel.clone().cancelled_owned())
+        .await;
         // Whatever ended the server, stop the link and the browser sessions too.
         cancel.cancel();
         drop(done);
@@ -244,6 +337,27 @@ impl Server {
             source,
         })
     }
+}
+
+/// Creates the administrator `admin` from `password` when the database has no administrator.
+fn ensure_admin(store: &store::Store, password: Option<&AdminPassword>) -> Result<(), Error> {
+    if store.admin_count()? > 0 {
+        return Ok(());
+    }
+    let Some(password) = password.filter(|p| !p.0.is_empty()) else {
+        return Err(Error::NoAdmin);
+    };
+    let hash = auth::hash_password(&password.0);
+    match store.create_user("admin", auth::ConsoleRole::Admin, &hash) {
+        Ok(_) => {}
+        // A user called admin exists but lost the role: give it back with the new password.
+        Err(store::StoreError::UserExists(_)) => {
+            store.update_user("admin", Some(auth::ConsoleRole::Admin), Some(&hash))?;
+        }
+        Err(e) => return Err(e.into()),
+    }
+    tracing::info!("created the first administrator, admin, from MODARM_ADMIN_PASSWORD");
+    Ok(())
 }
 
 /// Whether `addr` looks like `host:port` with a numeric port.

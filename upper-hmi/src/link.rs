@@ -25,7 +25,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::console::{ConsoleMessage, LinkState};
 use crate::hub::{Counters, Hub};
-use crate::requests::{BrowserId, Refusal, RequestTable};
+use crate::requests::{BrowserId, CommandAudit, Refusal, RequestTable};
 use crate::MasterToken;
 
 /// Requests from browsers waiting for the link task.
@@ -50,6 +50,8 @@ pub struct Forward {
     pub browser: BrowserId,
     /// The request with the browser's id.
     pub request: Request,
+    /// The audit record to complete with the outcome.
+    pub audit: Option<CommandAudit>,
 }
 
 /// Where and as whom to connect.
@@ -295,8 +297,15 @@ impl MasterLink {
 
     /// Sends one browser request upstream with a fresh id; an `Err` means the link is gone.
     async fn forward(&mut self, writer: &mut OwnedWriteHalf, f: Forward) -> Result<(), String> {
-        let Forward { browser, request } = f;
-        let upstream = match self.table.insert(browser, request.id, &request.op) {
+        let Forward {
+            browser,
+            request,
+            audit,
+        } = f;
+        let upstream = match self
+            .table
+            .insert(browser, request.id, &request.op, audit.clone())
+        {
             Ok(up) => up,
             Err(refusal) => {
                 let message = match refusal {
@@ -310,6 +319,7 @@ impl MasterLink {
                 };
                 self.answer(
                     browser,
+                    audit,
                     Response::err(Some(request.id), ErrorBody::new(ErrorCode::Busy, message)),
                 );
                 return Ok(());
@@ -371,6 +381,7 @@ impl MasterLink {
                     Some(p) => {
                         r.id = Some(p.id);
                         Counters::bump(&self.hub.counters.responses_relayed);
+                        self.hub.settle(p.audit, &r);
                         if !self.hub.send_to(p.browser, &ConsoleMessage::Response(r)) {
                             tracing::info!(
                                 browser = p.browser,
@@ -409,6 +420,7 @@ impl MasterLink {
         Counters::bump(&self.hub.counters.requests_unavailable);
         self.answer(
             f.browser,
+            f.audit,
             Response::err(
                 Some(f.request.id),
                 ErrorBody::new(
@@ -426,12 +438,15 @@ impl MasterLink {
             tracing::warn!(browser = p.browser, id = p.id, op = %p.op, "{message}");
             self.answer(
                 p.browser,
+                p.audit,
                 Response::err(Some(p.id), ErrorBody::new(ErrorCode::Unavailable, message)),
             );
         }
     }
 
-    fn answer(&self, browser: BrowserId, r: Response) {
+    /// Answers a browser's request here (it was not sent, or it was lost) and completes its audit record.
+    fn answer(&self, browser: BrowserId, audit: Option<CommandAudit>, r: Response) {
+        self.hub.settle(audit, &r);
         self.hub.send_to(browser, &ConsoleMessage::Response(r));
     }
 

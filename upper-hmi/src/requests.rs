@@ -7,11 +7,13 @@
 
 use std::collections::HashMap;
 
+use serde_json::Value;
+
 /// Identifies one browser connection for the life of the process.
 pub type BrowserId = u64;
 
 /// A browser request in flight upstream.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Pending {
     /// The browser that asked; only it gets the response.
     pub browser: BrowserId,
@@ -19,6 +21,21 @@ pub struct Pending {
     pub id: u64,
     /// The operation, for logs.
     pub op: String,
+    /// What the audit log records once the outcome is known.
+    pub audit: Option<CommandAudit>,
+}
+
+/// A browser command on its way to the audit log: who sent what, when.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CommandAudit {
+    /// The console user.
+    pub user: String,
+    /// When the browser sent it, Unix time in seconds.
+    pub time: f64,
+    /// The operation.
+    pub op: String,
+    /// Its arguments as sent.
+    pub args: Value,
 }
 
 /// Why a request was not forwarded.
@@ -55,7 +72,13 @@ impl RequestTable {
     }
 
     /// Records a browser request and returns the upstream id to send it with.
-    pub fn insert(&mut self, browser: BrowserId, id: u64, op: &str) -> Result<u64, Refusal> {
+    pub fn insert(
+        &mut self,
+        browser: BrowserId,
+        id: u64,
+        op: &str,
+        audit: Option<CommandAudit>,
+    ) -> Result<u64, Refusal> {
         let mut count = 0;
         for p in self.inflight.values().filter(|p| p.browser == browser) {
             if p.id == id {
@@ -76,6 +99,7 @@ impl RequestTable {
                 browser,
                 id,
                 op: op.to_string(),
+                audit,
             },
         );
         Ok(upstream)
@@ -111,15 +135,16 @@ mod tests {
     #[test]
     fn two_browsers_with_the_same_id_get_distinct_upstream_ids() {
         let mut t = RequestTable::new(8);
-        let a = t.insert(1, 7, "enable").unwrap();
-        let b = t.insert(2, 7, "disable").unwrap();
+        let a = t.insert(1, 7, "enable", None).unwrap();
+        let b = t.insert(2, 7, "disable", None).unwrap();
         assert_ne!(a, b);
         assert_eq!(
             t.complete(b),
             Some(Pending {
                 browser: 2,
                 id: 7,
-                op: "disable".into()
+                op: "disable".into(),
+                audit: None,
             })
         );
         assert_eq!(t.complete(a).unwrap().browser, 1);
@@ -128,7 +153,7 @@ mod tests {
     #[test]
     fn a_response_completes_its_request_exactly_once() {
         let mut t = RequestTable::new(8);
-        let up = t.insert(1, 3, "stop").unwrap();
+        let up = t.insert(1, 3, "stop", None).unwrap();
         assert!(t.complete(up).is_some());
         assert_eq!(t.complete(up), None);
         assert_eq!(t.complete(up + 100), None);
@@ -138,30 +163,33 @@ mod tests {
     #[test]
     fn upstream_ids_are_never_reused_even_after_a_drain() {
         let mut t = RequestTable::new(8);
-        let first = t.insert(1, 1, "stop").unwrap();
+        let first = t.insert(1, 1, "stop", None).unwrap();
         t.drain();
-        let second = t.insert(1, 1, "stop").unwrap();
+        let second = t.insert(1, 1, "stop", None).unwrap();
         assert!(second > first);
     }
 
     #[test]
     fn a_browser_cannot_reuse_an_id_in_flight_or_exceed_its_limit() {
         let mut t = RequestTable::new(2);
-        t.insert(1, 1, "stop").unwrap();
-        assert_eq!(t.insert(1, 1, "stop"), Err(Refusal::DuplicateId));
-        t.insert(1, 2, "stop").unwrap();
-        assert_eq!(t.insert(1, 3, "stop"), Err(Refusal::TooMany { limit: 2 }));
+        t.insert(1, 1, "stop", None).unwrap();
+        assert_eq!(t.insert(1, 1, "stop", None), Err(Refusal::DuplicateId));
+        t.insert(1, 2, "stop", None).unwrap();
+        assert_eq!(
+            t.insert(1, 3, "stop", None),
+            Err(Refusal::TooMany { limit: 2 })
+        );
         // Another browser is not affected by the first one's load.
-        assert!(t.insert(2, 1, "stop").is_ok());
+        assert!(t.insert(2, 1, "stop", None).is_ok());
         assert_eq!(t.len(), 3);
     }
 
     #[test]
     fn drain_returns_everything_in_flight_oldest_first() {
         let mut t = RequestTable::new(8);
-        t.insert(2, 10, "enable").unwrap();
-        t.insert(1, 11, "move_j").unwrap();
-        t.insert(2, 12, "stop").unwrap();
+        t.insert(2, 10, "enable", None).unwrap();
+        t.insert(1, 11, "move_j", None).unwrap();
+        t.insert(2, 12, "stop", None).unwrap();
         let ids: Vec<u64> = t.drain().into_iter().map(|p| p.id).collect();
         assert_eq!(ids, vec![10, 11, 12]);
         assert!(t.is_empty());

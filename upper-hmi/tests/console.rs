@@ -1,333 +1,16 @@
 //! The console end to end: browsers over WebSocket, upper-hmi, and a small NDJSON master-pc of the test's own.
 
-use std::net::SocketAddr;
-use std::sync::Arc;
+mod common;
+
 use std::time::Duration;
 
-use futures::{SinkExt, StreamExt};
-use proto::hmi::{
-    self, AssemblyInfo, ClientMessage, ErrorBody, ErrorCode, JointInfo, JointTelemetry,
-    OperatorState, Request, Response, Role, ServerMessage, TcpPose, Telemetry, Welcome,
-};
+use common::*;
+use futures::SinkExt;
+use proto::hmi::Role;
 use serde_json::{json, Value};
-use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
-use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, oneshot, Notify};
-use tokio::task::JoinHandle;
+use tokio::net::TcpListener;
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 use upper_hmi::{Config, Server};
-
-const TOKEN: &str = "test-token";
-const WAIT: Duration = Duration::from_secs(5);
-/// The fake master holds requests with this op unanswered, so a test can drop the link under them.
-const HELD_OP: &str = "home";
-
-/// What the fake master saw.
-#[derive(Debug)]
-enum Seen {
-    Hello {
-        conn: usize,
-        client_id: Option<String>,
-        role: Role,
-    },
-    Request {
-        conn: usize,
-        request: Request,
-    },
-}
-
-/// A minimal master-pc: checks the token, welcomes, streams telemetry, answers requests.
-struct FakeMaster {
-    addr: SocketAddr,
-    seen: mpsc::UnboundedReceiver<Seen>,
-    /// Makes the current connection close, as a crashed or restarted master would.
-    drop_link: Arc<Notify>,
-}
-
-impl FakeMaster {
-    async fn start() -> FakeMaster {
-        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let (tx, seen) = mpsc::unbounded_channel();
-        let drop_link = Arc::new(Notify::new());
-        let drop2 = drop_link.clone();
-        tokio::spawn(async move {
-            let mut conn = 0;
-            while let Ok((stream, _)) = listener.accept().await {
-                conn += 1;
-                tokio::spawn(fake_connection(conn, stream, tx.clone(), drop2.clone()));
-            }
-        });
-        FakeMaster {
-            addr,
-            seen,
-            drop_link,
-        }
-    }
-
-    async fn next_seen(&mut self) -> Seen {
-        tokio::time::timeout(WAIT, self.seen.recv())
-            .await
-            .expect("the fake master saw nothing in time")
-            .expect("the fake master stopped")
-    }
-
-    async fn next_request(&mut self) -> (usize, Request) {
-        loop {
-            if let Seen::Request { conn, request } = self.next_seen().await {
-                return (conn, request);
-            }
-        }
-    }
-}
-
-fn assembly() -> AssemblyInfo {
-    AssemblyInfo {
-        name: "test-2dof".into(),
-        dof: 2,
-        joints: (0..2)
-            .map(|i| JointInfo {
-                name: format!("j{}", i + 1),
-                kind: "rotary".into(),
-                size: "J110".into(),
-                lower: -3.0,
-                upper: 3.0,
-                max_speed: 1.0,
-                rated_torque: 50.0,
-                peak_torque: 100.0,
-            })
-            .collect(),
-    }
-}
-
-fn telemetry(seq: u64) -> Telemetry {
-    Telemetry {
-        seq,
-        time: seq as f64 * 0.02,
-        state: OperatorState::Disabled,
-        joints: (0..2)
-            .map(|i| JointTelemetry {
-                q: 0.1 * i as f64,
-                dq: 0.0,
-                tau: 0.0,
-                tau_ext: 0.0,
-                drive: "switch_on_disabled".into(),
-            })
-            .collect(),
-        tcp: TcpPose {
-            position: [0.3, 0.0, 0.5],
-            rpy: [0.0, 0.0, 0.0],
-        },
-        faults: vec![],
-        bus: None,
-    }
-}
-
-async fn fake_connection(
-    conn: usize,
-    stream: TcpStream,
-    seen: mpsc::UnboundedSender<Seen>,
-    drop_link: Arc<Notify>,
-) {
-    let (read, mut write) = stream.into_split();
-    let mut lines = BufReader::new(read).lines();
-    let Ok(Some(first)) = lines.next_line().await else {
-        return;
-    };
-    let hello = match hmi::parse_client_line(&first) {
-        Ok(ClientMessage::Hello(h)) => h,
-        _ => return,
-    };
-    let _ = seen.send(Seen::Hello {
-        conn,
-        client_id: hello.client_id.clone(),
-        role: hello.role,
-    });
-    if hello.token != TOKEN || hello.protocol != hmi::PROTOCOL_VERSION {
-        let refusal = ServerMessage::Error(ErrorBody::new(
-            ErrorCode::Unauthorized,
-            "wrong token; start the client with the master's MODARM_MASTER_TOKEN",
-        ));
-        let _ = write.write_all(hmi::to_line(&refusal).as_bytes()).await;
-        return;
-    }
-    let welcome = ServerMessage::Welcome(Welcome {
-        protocol: hmi::PROTOCOL_VERSION,
-        server: "fake-master 0.0.0".into(),
-        session: format!("s{conn}"),
-        role: Role::Operator,
-        assembly: assembly(),
-    });
-    if write
-        .write_all(hmi::to_line(&welcome).as_bytes())
-        .await
-        .is_err()
-    {
-        return;
-    }
-    let mut tick = tokio::time::interval(Duration::from_millis(20));
-    let mut seq = 0;
-    loop {
-        let out = tokio::select! {
-            _ = tick.tick() => {
-                seq += 1;
-                ServerMessage::Telemetry(telemetry(seq))
-            }
-            line = lines.next_line() => {
-                let Ok(Some(line)) = line else { return };
-                match hmi::parse_client_line(&line) {
-                    Ok(ClientMessage::Request(request)) => {
-                        let op = request.op.clone();
-                        let id = request.id;
-                        let _ = seen.send(Seen::Request { conn, request });
-                        if op == HELD_OP {
-                            continue;
-                        }
-                        ServerMessage::Response(Response::ok(id, json!({"op": op})))
-                    }
-                    Ok(ClientMessage::Hello(_)) => continue,
-                    Err(bad) => ServerMessage::Response(bad),
-                }
-            }
-            _ = drop_link.notified() => return,
-        };
-        if write
-            .write_all(hmi::to_line(&out).as_bytes())
-            .await
-            .is_err()
-        {
-            return;
-        }
-    }
-}
-
-/// A running console.
-struct Console {
-    addr: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    task: JoinHandle<Result<(), upper_hmi::Error>>,
-}
-
-impl Console {
-    async fn start(master: SocketAddr, token: &str) -> Console {
-        let server = Server::bind(Config::for_test(master.to_string(), token))
-            .await
-            .unwrap();
-        let addr = server.local_addr();
-        let (stop, stopped) = oneshot::channel();
-        let task = tokio::spawn(server.serve(async {
-            let _ = stopped.await;
-        }));
-        Console {
-            addr,
-            stop: Some(stop),
-            task,
-        }
-    }
-
-    async fn browser(&self) -> Browser {
-        let (ws, _) = tokio_tungstenite::connect_async(format!("ws://{}/ws", self.addr))
-            .await
-            .unwrap();
-        Browser { ws }
-    }
-
-    async fn get(&self, path: &str) -> (u16, String) {
-        let url = format!("http://{}{path}", self.addr);
-        tokio::task::spawn_blocking(move || {
-            let agent: ureq::Agent = ureq::Agent::config_builder()
-                .http_status_as_error(false)
-                .build()
-                .into();
-            let mut resp = agent.get(&url).call().unwrap();
-            let status = resp.status().as_u16();
-            (status, resp.body_mut().read_to_string().unwrap())
-        })
-        .await
-        .unwrap()
-    }
-
-    async fn stop(mut self) {
-        let _ = self.stop.take().unwrap().send(());
-        tokio::time::timeout(WAIT, self.task)
-            .await
-            .expect("the console did not stop in time")
-            .unwrap()
-            .unwrap();
-    }
-}
-
-/// One browser's WebSocket.
-struct Browser {
-    ws: WebSocketStream<MaybeTlsStream<TcpStream>>,
-}
-
-impl Browser {
-    /// The next JSON message, or None when the socket closed.
-    async fn next(&mut self) -> Option<Value> {
-        loop {
-            let msg = tokio::time::timeout(WAIT, self.ws.next())
-                .await
-                .expect("no message from the console in time");
-            match msg {
-                Some(Ok(Message::Text(t))) => {
-                    return Some(serde_json::from_str(t.as_str()).unwrap())
-                }
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return None,
-                Some(Ok(_)) => continue,
-            }
-        }
-    }
-
-    async fn next_of(&mut self, kind: &str) -> Value {
-        loop {
-            let m = self.next().await.expect("the console closed the socket");
-            if m["type"] == kind {
-                return m;
-            }
-        }
-    }
-
-    /// Reads until the link is up, from the welcome or a later `link` message.
-    async fn wait_link_up(&mut self) {
-        loop {
-            let m = self.next().await.expect("the console closed the socket");
-            let up = match m["type"].as_str() {
-                Some("welcome") => m["link"]["connected"] == true,
-                Some("link") => m["connected"] == true,
-                _ => false,
-            };
-            if up {
-                return;
-            }
-        }
-    }
-
-    async fn send(&mut self, text: impl Into<String>) {
-        self.ws.send(Message::text(text.into())).await.unwrap();
-    }
-
-    async fn request(&mut self, id: u64, op: &str, args: Value) {
-        self.send(json!({"type":"request","id":id,"op":op,"args":args}).to_string())
-            .await;
-    }
-
-    /// Every response that arrives within `window`.
-    async fn responses_within(&mut self, window: Duration) -> Vec<Value> {
-        let mut out = Vec::new();
-        let deadline = tokio::time::Instant::now() + window;
-        while let Ok(Some(Ok(msg))) = tokio::time::timeout_at(deadline, self.ws.next()).await {
-            if let Message::Text(t) = msg {
-                let v: Value = serde_json::from_str(t.as_str()).unwrap();
-                if v["type"] == "response" {
-                    out.push(v);
-                }
-            }
-        }
-        out
-    }
-}
 
 #[tokio::test]
 async fn a_browser_gets_the_welcome_then_telemetry() {
@@ -566,40 +249,22 @@ async fn the_page_health_and_metrics_are_served() {
     let mut b = console.browser().await;
     b.wait_link_up().await;
 
-    let (status, html) = console.get("/").await;
+    // Without a session the page sends the browser to the login page.
+    let a = console.http("GET", "/", None, None).await;
+    assert_eq!(a.status, 303, "{a:?}");
+    let (status, login) = console.get("/login").await;
     assert_eq!(status, 200);
-    let mut ids: Vec<String> = [
-        "state",
-        "link",
-        "tcp-x",
-        "tcp-y",
-        "tcp-z",
-        "tcp-a",
-        "tcp-b",
-        "tcp-g",
-        "btn-enable",
-        "btn-disable",
-        "btn-stop",
-        "btn-estop",
-        "movej-speed",
-        "btn-movej",
-        "log",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    ids.extend((0..6).map(|i| format!("joint-{i}")));
-    ids.extend((0..6).map(|i| format!("movej-{i}")));
-    for id in ids {
+    for id in ["login-user", "login-password", "btn-login", "login-error"] {
         assert!(
-            html.contains(&format!("id=\"{id}\"")),
-            "the page lacks #{id}"
+            login.contains(&format!("id=\"{id}\"")),
+            "the login page lacks #{id}"
         );
     }
-    let (status, js) = console.get("/app.js").await;
-    assert_eq!(status, 200);
-    assert!(js.contains("\"Escape\""));
-    assert_eq!(console.get("/style.css").await.0, 200);
+    // With one, the browser app is served (its content is the web app's own).
+    let cookie = console.login(ADMIN.0, ADMIN.1).await;
+    let a = console.http("GET", "/", Some(&cookie), None).await;
+    assert_eq!(a.status, 200, "{a:?}");
+    assert!(a.content_type.unwrap_or_default().starts_with("text/html"));
     assert_eq!(console.get("/nope").await.0, 404);
 
     let (status, body) = console.get("/healthz").await;

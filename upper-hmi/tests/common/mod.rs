@@ -1,0 +1,470 @@
+//! Shared by upper-hmi's integration tests: a small NDJSON master-pc of the tests' own, a running
+//! console, browsers that log in and speak `/ws`, and an HTTP client with a cookie.
+
+#![allow(dead_code)]
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use futures::{SinkExt, StreamExt};
+use proto::hmi::{
+    self, AssemblyInfo, ClientMessage, ErrorBody, ErrorCode, JointInfo, JointTelemetry,
+    OperatorState, Request, Response, Role, ServerMessage, TcpPose, Telemetry, Welcome,
+};
+use serde_json::{json, Value};
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{mpsc, oneshot, Notify};
+use tokio::task::JoinHandle;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
+use upper_hmi::{Config, Server};
+
+pub const TOKEN: &str = "test-token";
+pub const WAIT: Duration = Duration::from_secs(5);
+/// The fake master holds requests with this op unanswered, so a test can drop the link under them.
+pub const HELD_OP: &str = "home";
+
+/// What the fake master saw.
+#[derive(Debug)]
+pub enum Seen {
+    Hello {
+        conn: usize,
+        client_id: Option<String>,
+        role: Role,
+    },
+    Request {
+        conn: usize,
+        request: Request,
+    },
+}
+
+/// A minimal master-pc: checks the token, welcomes, streams telemetry, answers requests.
+pub struct FakeMaster {
+    pub addr: SocketAddr,
+    pub seen: mpsc::UnboundedReceiver<Seen>,
+    /// Makes the current connection close, as a crashed or restarted master would.
+    pub drop_link: Arc<Notify>,
+}
+
+impl FakeMaster {
+    pub async fn start() -> FakeMaster {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (tx, seen) = mpsc::unbounded_channel();
+        let drop_link = Arc::new(Notify::new());
+        let drop2 = drop_link.clone();
+        tokio::spawn(async move {
+            let mut conn = 0;
+            while let Ok((stream, _)) = listener.accept().await {
+                conn += 1;
+                tokio::spawn(fake_connection(conn, stream, tx.clone(), drop2.clone()));
+            }
+        });
+        FakeMaster {
+            addr,
+            seen,
+            drop_link,
+        }
+    }
+
+    pub async fn next_seen(&mut self) -> Seen {
+        tokio::time::timeout(WAIT, self.seen.recv())
+            .await
+            .expect("the fake master saw nothing in time")
+            .expect("the fake master stopped")
+    }
+
+    pub async fn next_request(&mut self) -> (usize, Request) {
+        loop {
+            if let Seen::Request { conn, request } = self.next_seen().await {
+                return (conn, request);
+            }
+        }
+    }
+}
+
+pub fn assembly() -> AssemblyInfo {
+    AssemblyInfo {
+        name: "test-2dof".into(),
+        dof: 2,
+        joints: (0..2)
+            .map(|i| JointInfo {
+                name: format!("j{}", i + 1),
+                kind: "rotary".into(),
+                size: "J110".into(),
+                lower: -3.0,
+                upper: 3.0,
+                max_speed: 1.0,
+                rated_torque: 50.0,
+                peak_torque: 100.0,
+            })
+            .collect(),
+    }
+}
+
+pub fn telemetry(seq: u64) -> Telemetry {
+    Telemetry {
+        seq,
+        time: seq as f64 * 0.02,
+        state: OperatorState::Disabled,
+        joints: (0..2)
+            .map(|i| JointTelemetry {
+                q: 0.1 * i as f64,
+                dq: 0.0,
+                tau: 0.0,
+                tau_ext: 0.0,
+                drive: "switch_on_disabled".into(),
+            })
+            .collect(),
+        tcp: TcpPose {
+            position: [0.3, 0.0, 0.5],
+            rpy: [0.0, 0.0, 0.0],
+        },
+        faults: vec![],
+        bus: None,
+    }
+}
+
+pub async fn fake_connection(
+    conn: usize,
+    stream: TcpStream,
+    seen: mpsc::UnboundedSender<Seen>,
+    drop_link: Arc<Notify>,
+) {
+    let (read, mut write) = stream.into_split();
+    let mut lines = BufReader::new(read).lines();
+    let Ok(Some(first)) = lines.next_line().await else {
+        return;
+    };
+    let hello = match hmi::parse_client_line(&first) {
+        Ok(ClientMessage::Hello(h)) => h,
+        _ => return,
+    };
+    let _ = seen.send(Seen::Hello {
+        conn,
+        client_id: hello.client_id.clone(),
+        role: hello.role,
+    });
+    if hello.token != TOKEN || hello.protocol != hmi::PROTOCOL_VERSION {
+        let refusal = ServerMessage::Error(ErrorBody::new(
+            ErrorCode::Unauthorized,
+            "wrong token; start the client with the master's MODARM_MASTER_TOKEN",
+        ));
+        let _ = write.write_all(hmi::to_line(&refusal).as_bytes()).await;
+        return;
+    }
+    let welcome = ServerMessage::Welcome(Welcome {
+        protocol: hmi::PROTOCOL_VERSION,
+        server: "fake-master 0.0.0".into(),
+        session: format!("s{conn}"),
+        role: Role::Operator,
+        assembly: assembly(),
+    });
+    if write
+        .write_all(hmi::to_line(&welcome).as_bytes())
+        .await
+        .is_err()
+    {
+        return;
+    }
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    let mut seq = 0;
+    loop {
+        let out = tokio::select! {
+            _ = tick.tick() => {
+                seq += 1;
+                ServerMessage::Telemetry(telemetry(seq))
+            }
+            line = lines.next_line() => {
+                let Ok(Some(line)) = line else { return };
+                match hmi::parse_client_line(&line) {
+                    Ok(ClientMessage::Request(request)) => {
+                        let op = request.op.clone();
+                        let id = request.id;
+                        let _ = seen.send(Seen::Request { conn, request });
+                        if op == HELD_OP {
+                            continue;
+                        }
+                        ServerMessage::Response(Response::ok(id, json!({"op": op})))
+                    }
+                    Ok(ClientMessage::Hello(_)) => continue,
+                    Err(bad) => ServerMessage::Response(bad),
+                }
+            }
+            _ = drop_link.notified() => return,
+        };
+        if write
+            .write_all(hmi::to_line(&out).as_bytes())
+            .await
+            .is_err()
+        {
+            return;
+        }
+    }
+}
+
+/// An HTTP answer: status, `Set-Cookie` (if any), `Retry-After` (if any) and body.
+#[derive(Debug, Clone)]
+pub struct Answer {
+    pub status: u16,
+    pub set_cookie: Option<String>,
+    pub retry_after: Option<String>,
+    pub content_type: Option<String>,
+    pub body: String,
+}
+
+impl Answer {
+    /// The body as JSON.
+    pub fn json(&self) -> Value {
+        serde_json::from_str(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.body))
+    }
+
+    /// The error code of an error body.
+    pub fn code(&self) -> String {
+        self.json()["error"]["code"]
+            .as_str()
+            .unwrap_or("")
+            .to_string()
+    }
+}
+
+/// A running console.
+pub struct Console {
+    pub addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    task: JoinHandle<Result<(), upper_hmi::Error>>,
+}
+
+/// The first administrator's name and password in every test console.
+pub const ADMIN: (&str, &str) = ("admin", Config::TEST_ADMIN_PASSWORD);
+
+impl Console {
+    pub async fn start(master: SocketAddr, token: &str) -> Console {
+        Console::start_with(Config::for_test(master.to_string(), token)).await
+    }
+
+    pub async fn start_with(config: Config) -> Console {
+        let server = Server::bind(config).await.unwrap();
+        let addr = server.local_addr();
+        let (stop, stopped) = oneshot::channel();
+        let task = tokio::spawn(server.serve(async {
+            let _ = stopped.await;
+        }));
+        Console {
+            addr,
+            stop: Some(stop),
+            task,
+        }
+    }
+
+    /// One HTTP request with an optional cookie and JSON body.
+    pub async fn http(
+        &self,
+        method: &str,
+        path: &str,
+        cookie: Option<&str>,
+        body: Option<Value>,
+    ) -> Answer {
+        let url = format!("http://{}{path}", self.addr);
+        let method = method.to_string();
+        let cookie = cookie.map(str::to_string);
+        tokio::task::spawn_blocking(move || {
+            let agent: ureq::Agent = ureq::Agent::config_builder()
+                .http_status_as_error(false)
+                .max_redirects(0)
+                .build()
+                .into();
+            let mut req = ureq::http::Request::builder()
+                .method(method.as_str())
+                .uri(&url);
+            if let Some(c) = &cookie {
+                req = req.header("Cookie", c);
+            }
+            let resp = match body {
+                Some(b) => agent.run(
+                    req.header("Content-Type", "application/json")
+                        .body(b.to_string())
+                        .unwrap(),
+                ),
+                None => agent.run(req.body(()).unwrap()),
+            };
+            let mut resp = resp.unwrap();
+            let header = |name: &str| {
+                resp.headers()
+                    .get(name)
+                    .and_then(|v| v.to_str().ok())
+                    .map(str::to_string)
+            };
+            let set_cookie = header("set-cookie");
+            let retry_after = header("retry-after");
+            let content_type = header("content-type");
+            Answer {
+                status: resp.status().as_u16(),
+                set_cookie,
+                retry_after,
+                content_type,
+                body: resp.body_mut().read_to_string().unwrap_or_default(),
+            }
+        })
+        .await
+        .unwrap()
+    }
+
+    pub async fn get(&self, path: &str) -> (u16, String) {
+        let a = self.http("GET", path, None, None).await;
+        (a.status, a.body)
+    }
+
+    /// Logs in and returns the `Cookie` header value to send.
+    pub async fn login(&self, user: &str, password: &str) -> String {
+        let a = self
+            .http(
+                "POST",
+                "/api/login",
+                None,
+                Some(json!({"user": user, "password": password})),
+            )
+            .await;
+        assert_eq!(a.status, 200, "login as {user}: {}", a.body);
+        let c = a.set_cookie.expect("login sets a cookie");
+        c.split(';').next().unwrap().trim().to_string()
+    }
+
+    /// Creates a user as the administrator and returns a cookie of theirs.
+    pub async fn user(&self, user: &str, role: &str) -> String {
+        let admin = self.login(ADMIN.0, ADMIN.1).await;
+        let password = format!("{user}-password");
+        let a = self
+            .http(
+                "POST",
+                "/api/users",
+                Some(&admin),
+                Some(json!({"user": user, "password": password, "role": role})),
+            )
+            .await;
+        assert_eq!(a.status, 201, "create {user}: {}", a.body);
+        self.login(user, &password).await
+    }
+
+    /// A browser logged in as the administrator.
+    pub async fn browser(&self) -> Browser {
+        let cookie = self.login(ADMIN.0, ADMIN.1).await;
+        self.browser_with(&cookie).await
+    }
+
+    /// A browser with `cookie`, from this console's own origin.
+    pub async fn browser_with(&self, cookie: &str) -> Browser {
+        let origin = format!("http://{}", self.addr);
+        Browser {
+            ws: self
+                .ws(Some(cookie), Some(&origin))
+                .await
+                .expect("websocket opens"),
+        }
+    }
+
+    /// Opens `/ws` with the given cookie and Origin; `Err` is the HTTP status of a refusal.
+    pub async fn ws(
+        &self,
+        cookie: Option<&str>,
+        origin: Option<&str>,
+    ) -> Result<WebSocketStream<MaybeTlsStream<TcpStream>>, u16> {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut req = format!("ws://{}/ws", self.addr)
+            .into_client_request()
+            .unwrap();
+        if let Some(c) = cookie {
+            req.headers_mut().insert("Cookie", c.parse().unwrap());
+        }
+        if let Some(o) = origin {
+            req.headers_mut().insert("Origin", o.parse().unwrap());
+        }
+        match tokio_tungstenite::connect_async(req).await {
+            Ok((ws, _)) => Ok(ws),
+            Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => Err(resp.status().as_u16()),
+            Err(e) => panic!("websocket failed otherwise: {e}"),
+        }
+    }
+
+    pub async fn stop(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        tokio::time::timeout(WAIT, self.task)
+            .await
+            .expect("the console did not stop in time")
+            .unwrap()
+            .unwrap();
+    }
+}
+
+/// One browser's WebSocket.
+pub struct Browser {
+    pub ws: WebSocketStream<MaybeTlsStream<TcpStream>>,
+}
+
+impl Browser {
+    /// The next JSON message, or None when the socket closed.
+    pub async fn next(&mut self) -> Option<Value> {
+        loop {
+            let msg = tokio::time::timeout(WAIT, self.ws.next())
+                .await
+                .expect("no message from the console in time");
+            match msg {
+                Some(Ok(Message::Text(t))) => {
+                    return Some(serde_json::from_str(t.as_str()).unwrap())
+                }
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return None,
+                Some(Ok(_)) => continue,
+            }
+        }
+    }
+
+    pub async fn next_of(&mut self, kind: &str) -> Value {
+        loop {
+            let m = self.next().await.expect("the console closed the socket");
+            if m["type"] == kind {
+                return m;
+            }
+        }
+    }
+
+    /// Reads until the link is up, from the welcome or a later `link` message.
+    pub async fn wait_link_up(&mut self) {
+        loop {
+            let m = self.next().await.expect("the console closed the socket");
+            let up = match m["type"].as_str() {
+                Some("welcome") => m["link"]["connected"] == true,
+                Some("link") => m["connected"] == true,
+                _ => false,
+            };
+            if up {
+                return;
+            }
+        }
+    }
+
+    pub async fn send(&mut self, text: impl Into<String>) {
+        self.ws.send(Message::text(text.into())).await.unwrap();
+    }
+
+    pub async fn request(&mut self, id: u64, op: &str, args: Value) {
+        self.send(json!({"type":"request","id":id,"op":op,"args":args}).to_string())
+            .await;
+    }
+
+    /// Every response that arrives within `window`.
+    pub async fn responses_within(&mut self, window: Duration) -> Vec<Value> {
+        let mut out = Vec::new();
+        let deadline = tokio::time::Instant::now() + window;
+        while let Ok(Some(Ok(msg))) = tokio::time::timeout_at(deadline, self.ws.next()).await {
+            if let Message::Text(t) = msg {
+                let v: Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["type"] == "response" {
+                    out.push(v);
+                }
+            }
+        }
+        out
+    }
+}
