@@ -2,6 +2,7 @@
 
 mod health;
 mod kin_cli;
+mod scenario;
 mod up;
 
 use std::future::Future;
@@ -37,6 +38,8 @@ enum Command {
     Ik(kin_cli::IkArgs),
     /// Print an assembly as URDF.
     Urdf(kin_cli::UrdfArgs),
+    /// Scripted end-to-end scenarios: `modarm scenario run tests/scenarios`.
+    Scenario(scenario::ScenarioArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -61,6 +64,7 @@ fn main() -> anyhow::Result<()> {
         Command::Fk(args) => kin_cli::fk(args),
         Command::Ik(args) => kin_cli::ik(args),
         Command::Urdf(args) => kin_cli::urdf(args),
+        Command::Scenario(args) => scenario::main(args),
     }
 }
 

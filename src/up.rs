@@ -149,6 +149,16 @@ impl Launcher {
 
     /// Starts `s`; it stops when the returned [`Running`]'s stdin is dropped.
     pub fn spawn(&self, s: &Service) -> anyhow::Result<Running> {
+        self.spawn_with(s, &[], None)
+    }
+
+    /// Starts `s` with extra environment, its output appended to `log` when given.
+    pub fn spawn_with(
+        &self,
+        s: &Service,
+        env: &[(String, String)],
+        log: Option<&std::path::Path>,
+    ) -> anyhow::Result<Running> {
         // `chrt` and `nice` set the policy before exec, so every thread of
         // the service inherits it.
         let mut command = match (&self.realtime, &self.niced) {
@@ -164,7 +174,18 @@ impl Launcher {
             }
             _ => Command::new(&self.exe),
         };
+        if let Some(path) = log {
+            let open = || {
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(path)
+                    .with_context(|| format!("cannot open the log {}", path.display()))
+            };
+            command.stdout(open()?).stderr(open()?);
+        }
         let mut child = command
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .args(&s.args)
             .env(SUPERVISED_ENV, "1")
             .env("MODARM_MASTER_TOKEN", &self.token)

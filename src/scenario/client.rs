@@ -1,0 +1,209 @@
+//! A client of master-pc's NDJSON link (DESIGN.md §2.1) for scenarios: requests
+//! by id, the latest telemetry, events, and a telemetry recording.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Context};
+use serde_json::{json, Value};
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+use tokio::net::tcp::OwnedWriteHalf;
+use tokio::net::TcpStream;
+use tokio::sync::watch;
+use tokio::time::Instant;
+
+/// What the reader task has seen.
+#[derive(Debug, Default)]
+pub struct Seen {
+    /// Responses by id, not yet taken.
+    pub responses: HashMap<u64, Value>,
+    /// The latest telemetry message.
+    pub telemetry: Option<Value>,
+    /// Events since the last request.
+    pub events: Vec<Value>,
+    /// Telemetry since `record`, when recording.
+    pub recording: Option<Vec<Value>>,
+    /// Lines that were not JSON or not a known message.
+    pub garbage: Vec<String>,
+    /// Why the connection ended, once it has.
+    pub closed: Option<String>,
+}
+
+/// One open link.
+pub struct Client {
+    writer: tokio::sync::Mutex<OwnedWriteHalf>,
+    seen: Arc<Mutex<Seen>>,
+    /// Bumped on every message, so waiters wake.
+    changes: watch::Receiver<u64>,
+    next_id: std::sync::atomic::AtomicU64,
+    /// The welcome.
+    pub welcome: Value,
+    /// When this client's last request was sent.
+    pub last_request: Mutex<Option<Instant>>,
+    reader: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for Client {
+    fn drop(&mut self) {
+        self.reader.abort();
+    }
+}
+
+/// How a hello ended.
+pub enum Hello {
+    /// Welcomed.
+    Welcome(Client),
+    /// Refused with this error body; the connection is closed.
+    Refused(Value),
+}
+
+impl Client {
+    /// Connects and says hello.
+    pub async fn connect(
+        addr: &str,
+        token: &str,
+        role: &str,
+        client_id: Option<&str>,
+    ) -> anyhow::Result<Hello> {
+        let stream = tokio::time::timeout(Duration::from_secs(5), TcpStream::connect(addr))
+            .await
+            .map_err(|_| anyhow!("connecting to master-pc at {addr} took over 5 s"))?
+            .with_context(|| format!("cannot connect to master-pc at {addr}"))?;
+        stream.set_nodelay(true)?;
+        let (rd, mut wr) = stream.into_split();
+        let mut hello = json!({"type":"hello","protocol":1,"client":"modarm-scenario","token":token,"role":role});
+        if let Some(id) = client_id {
+            hello["client_id"] = json!(id);
+        }
+        wr.write_all(format!("{hello}\n").as_bytes()).await?;
+        let mut lines = BufReader::new(rd).lines();
+        let first = tokio::time::timeout(Duration::from_secs(10), lines.next_line())
+            .await
+            .map_err(|_| anyhow!("master-pc at {addr} sent nothing within 10 s of hello"))??
+            .ok_or_else(|| anyhow!("master-pc at {addr} closed the link after hello"))?;
+        let first: Value = serde_json::from_str(&first)
+            .with_context(|| format!("master-pc's answer to hello is not JSON: {first:.200}"))?;
+        if first["type"] != "welcome" {
+            return Ok(Hello::Refused(first));
+        }
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let (tx, changes) = watch::channel(0u64);
+        let reader = {
+            let seen = seen.clone();
+            tokio::spawn(async move {
+                let why = loop {
+                    match lines.next_line().await {
+                        Ok(Some(line)) => {
+                            let mut s = seen.lock().expect("not poisoned");
+                            match serde_json::from_str::<Value>(&line) {
+                                Ok(m) => match m["type"].as_str() {
+                                    Some("response") => {
+                                        if let Some(id) = m["id"].as_u64() {
+                                            s.responses.insert(id, m);
+                                        } else {
+                                            s.garbage.push(line);
+                                        }
+                                    }
+                                    Some("telemetry") => {
+                                        if let Some(r) = s.recording.as_mut() {
+                                            r.push(m.clone());
+                                        }
+                                        s.telemetry = Some(m);
+                                    }
+                                    Some("event") => s.events.push(m),
+                                    _ => s.garbage.push(line),
+                                },
+                                Err(_) => s.garbage.push(line),
+                            }
+                        }
+                        Ok(None) => break "master-pc closed the link".to_string(),
+                        Err(e) => break format!("the link failed: {e}"),
+                    }
+                    tx.send_modify(|n| *n += 1);
+                };
+                seen.lock().expect("not poisoned").closed = Some(why);
+                tx.send_modify(|n| *n += 1);
+            })
+        };
+        Ok(Hello::Welcome(Client {
+            writer: tokio::sync::Mutex::new(wr),
+            seen,
+            changes,
+            next_id: std::sync::atomic::AtomicU64::new(1),
+            welcome: first,
+            last_request: Mutex::new(None),
+            reader,
+        }))
+    }
+
+    /// A fresh request id.
+    pub fn next_id(&self) -> u64 {
+        self.next_id
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Sends one line as it is (a newline is added).
+    pub async fn send_line(&self, line: &str) -> anyhow::Result<()> {
+        let mut w = self.writer.lock().await;
+        w.write_all(line.as_bytes()).await?;
+        w.write_all(b"\n").await?;
+        Ok(())
+    }
+
+    /// Sends a request; events seen so far are forgotten.
+    pub async fn send_request(&self, id: u64, op: &str, args: &Value) -> anyhow::Result<()> {
+        {
+            let mut s = self.seen.lock().expect("not poisoned");
+            s.events.clear();
+            s.responses.remove(&id);
+        }
+        *self.last_request.lock().expect("not poisoned") = Some(Instant::now());
+        let msg = json!({"type":"request","id":id,"op":op,"args":args});
+        self.send_line(&msg.to_string())
+            .await
+            .with_context(|| format!("cannot send {op} to master-pc"))
+    }
+
+    /// Waits for the response with `id`.
+    pub async fn response(&self, id: u64, timeout: Duration) -> anyhow::Result<Value> {
+        self.until(timeout, |s| {
+            if let Some(r) = s.responses.remove(&id) {
+                return Some(Ok(r));
+            }
+            s.closed
+                .as_ref()
+                .map(|why| Err(anyhow!("no response to request {id}: {why}")))
+        })
+        .await
+        .unwrap_or_else(|| bail!("no response to request {id} within {timeout:?}"))
+    }
+
+    /// Calls `f` on what has been seen, after every message, until it returns
+    /// `Some` or `timeout` passes (then `None`).
+    pub async fn until<T>(
+        &self,
+        timeout: Duration,
+        mut f: impl FnMut(&mut Seen) -> Option<T>,
+    ) -> Option<T> {
+        let deadline = Instant::now() + timeout;
+        let mut changes = self.changes.clone();
+        loop {
+            changes.borrow_and_update();
+            if let Some(v) = f(&mut self.seen.lock().expect("not poisoned")) {
+                return Some(v);
+            }
+            match tokio::time::timeout_at(deadline, changes.changed()).await {
+                Err(_) => return None,
+                // The link is gone: nothing more will arrive.
+                Ok(Err(_)) => return f(&mut self.seen.lock().expect("not poisoned")),
+                Ok(Ok(())) => {}
+            }
+        }
+    }
+
+    /// Runs `f` on what has been seen.
+    pub fn with<T>(&self, f: impl FnOnce(&mut Seen) -> T) -> T {
+        f(&mut self.seen.lock().expect("not poisoned"))
+    }
+}

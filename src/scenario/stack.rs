@@ -1,0 +1,246 @@
+//! The system a scenario runs against: the four services started as `modarm up`
+//! starts them, on free ports and a private bus, with fault proxies where the
+//! scenario asks, and the means to kill and restart any tier.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use clap::Parser;
+
+use super::file::{Port, ProxyLink, ProxyMode, SystemSpec, Tier};
+use super::proxy::Proxy;
+use crate::up::{self, Launcher, Running, Service, UpArgs};
+
+/// The token every scenario system uses on the master link.
+pub const TOKEN: &str = "scenario-token-5c1e";
+/// The console's first administrator's password in scenario systems.
+pub const ADMIN_PASSWORD: &str = "scenario-admin";
+
+#[derive(Parser)]
+struct Wrap {
+    #[command(flatten)]
+    up: UpArgs,
+}
+
+/// Where everything listens.
+#[derive(Debug, Clone)]
+pub struct Addrs {
+    /// The console's base URL.
+    pub console: String,
+    /// master-pc's NDJSON link, host:port.
+    pub master: String,
+    /// master-pc's health and metrics base URL.
+    pub master_http: String,
+    /// motion-ctrl's Modbus server, host:port.
+    pub modbus: String,
+    /// motion-ctrl's health and metrics base URL.
+    pub motion_http: String,
+    /// drive-sim's control API base URL.
+    pub sim: String,
+    /// The CAN bus.
+    pub can: String,
+}
+
+impl Addrs {
+    /// host:port of `port`.
+    pub fn socket(&self, port: Port) -> String {
+        let strip = |u: &str| {
+            u.trim_start_matches("http://")
+                .trim_end_matches('/')
+                .to_string()
+        };
+        match port {
+            Port::Console => strip(&self.console),
+            Port::Master => self.master.clone(),
+            Port::MasterHttp => strip(&self.master_http),
+            Port::Modbus => self.modbus.clone(),
+            Port::MotionHttp => strip(&self.motion_http),
+            Port::Sim => strip(&self.sim),
+        }
+    }
+}
+
+/// A running system; dropping it stops every service and proxy.
+pub struct Stack {
+    /// The addresses.
+    pub addrs: Addrs,
+    launcher: Launcher,
+    services: Vec<Service>,
+    running: Vec<Option<Running>>,
+    env: Vec<(String, String)>,
+    proxies: HashMap<ProxyLink, Proxy>,
+    log: PathBuf,
+}
+
+impl Drop for Stack {
+    fn drop(&mut self) {
+        let mut all: Vec<Running> = self.running.iter_mut().filter_map(Option::take).collect();
+        up::stop_all(&mut all);
+    }
+}
+
+impl Stack {
+    /// Starts the system `spec` describes; the services' output goes to `log`.
+    pub async fn start(spec: &SystemSpec, log: &Path, bus_tag: u16) -> anyhow::Result<Stack> {
+        let host = "127.0.0.1";
+        let port = |_: ()| up::free_port(host).map(|p| p.to_string());
+        let modbus_port = port(())?;
+        let master_port = port(())?;
+        let pid = std::process::id();
+        let can = format!(
+            "udp://239.255.{}.{}:{}",
+            100 + pid % 100,
+            1 + bus_tag % 250,
+            41000 + (pid % 2000) as u16 + bus_tag % 1000
+        );
+        let assembly = spec.assembly.clone().unwrap_or_else(|| "paper-6dof".into());
+        let mut argv: Vec<String> = vec![
+            "up".into(),
+            "--host".into(),
+            host.into(),
+            "--hmi-port".into(),
+            port(())?,
+            "--master-port".into(),
+            master_port.clone(),
+            "--master-http-port".into(),
+            port(())?,
+            "--modbus-port".into(),
+            modbus_port.clone(),
+            "--motion-http-port".into(),
+            port(())?,
+            "--sim-port".into(),
+            port(())?,
+            "--can".into(),
+            can.clone(),
+            "--assembly".into(),
+            assembly,
+        ];
+        let mut proxies = HashMap::new();
+        for link in &spec.proxies {
+            let upstream: SocketAddr = match link {
+                ProxyLink::MasterModbus => format!("{host}:{modbus_port}"),
+                ProxyLink::HmiMaster => format!("{host}:{master_port}"),
+            }
+            .parse()
+            .expect("a socket address");
+            let p = Proxy::start(format!("{host}:0").parse().expect("valid"), upstream)
+                .await
+                .with_context(|| format!("cannot start the {} fault proxy", link.name()))?;
+            argv.push(match link {
+                ProxyLink::MasterModbus => "--master-modbus".into(),
+                ProxyLink::HmiMaster => "--hmi-master".into(),
+            });
+            argv.push(p.listen.to_string());
+            proxies.insert(*link, p);
+        }
+        let args = Wrap::try_parse_from(argv)
+            .context("the scenario's system flags")?
+            .up;
+        let addrs = Addrs {
+            console: format!("http://{host}:{}/", args.hmi_port),
+            master: format!("{host}:{}", args.master_port),
+            master_http: format!("http://{host}:{}", args.master_http_port),
+            modbus: format!("{host}:{}", args.modbus_port),
+            motion_http: format!("http://{host}:{}", args.motion_http_port),
+            sim: format!("http://{host}:{}", args.sim_port),
+            can,
+        };
+        let launcher = Launcher::new(&args, TOKEN.into(), ADMIN_PASSWORD.into())?;
+        let services = up::plan(&args);
+        // As in the end-to-end tests: this shared VM stalls for milliseconds
+        // under load, so the master watchdog gets 10 cycles unless the
+        // scenario (or the caller's environment) says otherwise.
+        let mut env: Vec<(String, String)> = vec![(
+            "MODARM_WATCHDOG_CYCLES".into(),
+            std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "10".into()),
+        )];
+        env.extend(spec.env.iter().map(|(k, v)| (k.clone(), v.clone())));
+        let mut stack = Stack {
+            addrs,
+            launcher,
+            running: services.iter().map(|_| None).collect(),
+            services,
+            env,
+            proxies,
+            log: log.to_path_buf(),
+        };
+        for i in 0..stack.services.len() {
+            stack.start_one(i, args.start_timeout).await?;
+        }
+        Ok(stack)
+    }
+
+    fn index(&self, tier: Tier) -> usize {
+        self.services
+            .iter()
+            .position(|s| s.name == tier.name())
+            .expect("every tier is planned")
+    }
+
+    async fn start_one(&mut self, i: usize, timeout_s: f64) -> anyhow::Result<()> {
+        let mut r = self
+            .launcher
+            .spawn_with(&self.services[i], &self.env, Some(&self.log))?;
+        let service = &self.services[i];
+        let result =
+            tokio::task::block_in_place(|| up::wait_healthy(service, &mut r.child, timeout_s));
+        self.running[i] = Some(r);
+        result.with_context(|| format!("see the services' log {}", self.log.display()))
+    }
+
+    /// Kills a tier (`KILL` or `TERM`) and reaps it.
+    pub async fn kill(&mut self, tier: Tier, signal: &str) -> anyhow::Result<()> {
+        let i = self.index(tier);
+        let Some(mut r) = self.running[i].take() else {
+            bail!(
+                "{} is not running (killed earlier and not restarted)",
+                tier.name()
+            );
+        };
+        if signal == "TERM" {
+            Command::new("kill")
+                .args(["-TERM", &r.child.id().to_string()])
+                .status()
+                .context("cannot run kill")?;
+        } else {
+            r.child.kill().context("cannot kill")?;
+        }
+        tokio::task::block_in_place(|| r.child.wait()).context("cannot reap")?;
+        Ok(())
+    }
+
+    /// Starts a killed tier again, as it was started, and waits for its health.
+    pub async fn restart(&mut self, tier: Tier) -> anyhow::Result<()> {
+        let i = self.index(tier);
+        if self.running[i].is_some() {
+            bail!("{} is running; kill it first", tier.name());
+        }
+        self.start_one(i, 60.0).await
+    }
+
+    /// Health URLs of the tiers that are running.
+    pub fn health_urls(&self) -> Vec<(&'static str, String)> {
+        self.services
+            .iter()
+            .zip(&self.running)
+            .filter(|(_, r)| r.is_some())
+            .map(|(s, _)| (s.name, s.health.clone()))
+            .collect()
+    }
+
+    /// Sets a proxy's mode.
+    pub fn proxy(&self, link: ProxyLink, mode: ProxyMode, delay: Duration) -> anyhow::Result<()> {
+        let p = self.proxies.get(&link).with_context(|| {
+            format!(
+                "the scenario has no {} proxy: add it to [system] proxies",
+                link.name()
+            )
+        })?;
+        p.set(mode, delay);
+        Ok(())
+    }
+}
