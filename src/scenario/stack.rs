@@ -118,7 +118,11 @@ impl Stack {
             can.clone(),
             "--assembly".into(),
             assembly,
+            // A fresh console database per scenario, beside its log.
+            "--hmi-data".into(),
+            log.with_extension("hmi-data").display().to_string(),
         ];
+        let _ = std::fs::remove_dir_all(log.with_extension("hmi-data"));
         let mut proxies = HashMap::new();
         for link in &spec.proxies {
             let upstream: SocketAddr = match link {
