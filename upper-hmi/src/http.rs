@@ -78,6 +78,13 @@ pub fn router(state: AppState) -> Router {
             "/api/users/{name}",
             axum::routing::put(api::update_user).delete(api::delete_user),
         )
+        .route("/api/programs", get(crate::programs::list))
+        .route(
+            "/api/programs/{name}",
+            get(crate::programs::get)
+                .put(crate::programs::put)
+                .delete(crate::programs::delete),
+        )
         .route("/ws", get(ws))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))

@@ -20,6 +20,7 @@ pub mod http;
 pub mod hub;
 pub mod link;
 pub mod outbox;
+pub mod programs;
 pub mod requests;
 pub mod store;
 

@@ -101,7 +101,7 @@ pub struct ProgramSummary {
     /// Who saved it last.
     pub updated_by: Option<String>,
     /// How many waypoints it has.
-    pub waypoints: usize,
+    pub waypoint_count: usize,
 }
 
 /// The database.
@@ -381,7 +381,7 @@ impl Store {
                 name: r.get(0)?,
                 updated: secs(r.get(1)?),
                 updated_by: r.get(2)?,
-                waypoints: r.get::<_, i64>(3)? as usize,
+                waypoint_count: r.get::<_, i64>(3)? as usize,
             })
         })?;
         Ok(rows.collect::<Result<_, _>>()?)
@@ -400,7 +400,7 @@ impl Store {
                             name: r.get(0)?,
                             updated: secs(r.get(1)?),
                             updated_by: r.get(2)?,
-                            waypoints: r.get::<_, i64>(3)? as usize,
+                            waypoint_count: r.get::<_, i64>(3)? as usize,
                         },
                         serde_json::from_str(&text).unwrap_or(Value::Null),
                     ))
@@ -437,7 +437,7 @@ impl Store {
                 name: name.to_string(),
                 updated: secs(now),
                 updated_by: Some(by.to_string()),
-                waypoints: count,
+                waypoint_count: count,
             },
             existed,
         ))
