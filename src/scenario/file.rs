@@ -217,6 +217,21 @@ pub struct Condition {
     pub telemetry: Vec<ValueCheck>,
 }
 
+impl Condition {
+    /// Whether only drive-sim's state is asked about (no link needed).
+    pub fn plant_only(&self) -> bool {
+        !self.plant.is_empty()
+            && self.state.is_none()
+            && self.joints_deg.is_none()
+            && self.tcp_mm.is_none()
+            && self.rpy_deg.is_none()
+            && self.drives.is_none()
+            && self.fault.is_none()
+            && self.event.is_none()
+            && self.telemetry.is_empty()
+    }
+}
+
 /// What a step of a figure is measured from the recorded telemetry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -301,7 +316,8 @@ pub enum Step {
         until: Condition,
         /// Give up after this many seconds.
         timeout_s: f64,
-        /// Record the time from this client's last request to the condition, s, as this figure.
+        /// Record the time from the last step that acted (a request, a sim call, a kill,
+        /// a proxy change …) until the condition holds, s, as this figure.
         #[serde(default)]
         measure: Option<String>,
         /// Fail when that figure is above this, s.

@@ -41,6 +41,9 @@ pub struct Runner<'a> {
     /// Figures measured so far.
     pub figures: Vec<Figure>,
     agent: ureq::Agent,
+    /// When the last step that acted on the system (a request, a fault, a
+    /// kill …) did so: what a `wait` with `measure` counts from.
+    last_action: Instant,
 }
 
 /// States that end a wait for anything else.
@@ -60,6 +63,7 @@ impl<'a> Runner<'a> {
                 .http_status_as_error(false)
                 .build()
                 .into(),
+            last_action: Instant::now(),
         }
     }
 
@@ -102,6 +106,19 @@ impl<'a> Runner<'a> {
     }
 
     async fn step(&mut self, step: &Step) -> anyhow::Result<()> {
+        let acts = !matches!(
+            step,
+            Step::Wait { .. }
+                | Step::Hold { .. }
+                | Step::Response { .. }
+                | Step::Record { .. }
+                | Step::Measure { .. }
+                | Step::Sleep { .. }
+                | Step::Healthy {}
+        );
+        if acts {
+            self.last_action = Instant::now();
+        }
         match step {
             Step::Request {
                 client,
@@ -203,12 +220,7 @@ impl<'a> Runner<'a> {
                 measure,
                 max_s,
             } => {
-                let started = self
-                    .client(client)?
-                    .last_request
-                    .lock()
-                    .expect("not poisoned")
-                    .unwrap_or_else(Instant::now);
+                let started = self.last_action;
                 self.wait_for(client, until, Duration::from_secs_f64(*timeout_s))
                     .await?;
                 if let Some(name) = measure {
@@ -451,8 +463,21 @@ impl<'a> Runner<'a> {
         cond: &Condition,
         timeout: Duration,
     ) -> anyhow::Result<()> {
-        let c = self.client(client)?;
         let deadline = Instant::now() + timeout;
+        if cond.plant_only() {
+            // Only the plant is asked about: no link is needed (it may be down).
+            loop {
+                let why = self.unmet_plant(cond).await?;
+                match why {
+                    None => return Ok(()),
+                    Some(why) if Instant::now() > deadline => {
+                        bail!("not within {timeout:?}: {why}")
+                    }
+                    Some(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+                }
+            }
+        }
+        let c = self.client(client)?;
         let initial = c.with(|s| s.telemetry.as_ref().map(|t| t["state"].clone()));
         loop {
             let why = match c.with(|s| s.telemetry.clone()) {
@@ -566,6 +591,11 @@ impl<'a> Runner<'a> {
                 return Ok(Some(format!("telemetry: {e:#}")));
             }
         }
+        self.unmet_plant(cond).await
+    }
+
+    /// Why the plant checks of `cond` do not hold, or None when they do.
+    async fn unmet_plant(&self, cond: &Condition) -> anyhow::Result<Option<String>> {
         if !cond.plant.is_empty() {
             let (status, text) =
                 self.http("GET", &format!("{}/api/state", self.stack.addrs.sim), None)?;
