@@ -372,11 +372,11 @@ async function refreshAudit() {
   if (!r.ok) { list.append(el('li', { className: 'err', textContent: apiError('GET /api/audit', r) })); return; }
   const entries = Array.isArray(r.data) ? r.data : (r.data?.entries || []);
   for (const e of entries) {
-    const when = e.time || e.at || e.timestamp || '';
-    const who = e.user || '';
-    const what = e.op || e.action || e.command || '';
-    const how = e.ok === undefined ? (e.outcome || e.result || '') : (e.ok ? 'ok' : `refused: ${e.error || ''}`);
-    list.append(el('li', { textContent: `${when}  ${who}  ${what}  ${typeof how === 'string' ? how : JSON.stringify(how)}` }));
+    const when = typeof e.time === 'number' ? new Date(e.time * 1000).toLocaleString() : String(e.time || '');
+    const what = [e.kind, e.op].filter(Boolean).join(' ');
+    const li = el('li', { textContent: `${when}  ${e.user || '(unknown)'}  ${what}  ${e.outcome || (e.ok ? 'ok' : '')}` });
+    if (e.ok === false) li.className = 'err';
+    list.append(li);
   }
   if (!entries.length) list.append(el('li', { className: 'muted', textContent: 'the audit log is empty' }));
 }

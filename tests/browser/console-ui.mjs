@@ -1,0 +1,248 @@
+// Drives the operator console in real Chromium against a running `modarm up`: a wrong password
+// refused, log in, enable, jog a joint, MoveJ with the 3D view following, teach two waypoints,
+// save and run them, the emergency stop and its alarm, a viewer's move refused. Screenshots go
+// to SHOT_DIR.
+//
+// Usage: node console-ui.mjs SHOT_DIR, then lines on stdin: the console's URL, then the admin
+// password. Chromium is started before the URL is read, so that its start-up (a second or more
+// of both cores) is over before the control system under test starts.
+// Prints `step: NAME ok` per step, and `console-ui: N passed, M failed` at the end.
+import { chromium } from 'playwright-core';
+import { mkdirSync, mkdtempSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { join } from 'node:path';
+import { createInterface } from 'node:readline';
+
+const [shotDir] = process.argv.slice(2);
+if (shotDir) mkdirSync(shotDir, { recursive: true });
+const DEG = Math.PI / 180;
+
+const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'modarm-chromium-')), {
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  headless: true,
+  viewport: { width: 1280, height: 800 },
+  // WebGL through SwiftShader, as a machine without a GPU has it.
+  args: ['--no-sandbox', '--enable-unsafe-swiftshader', '--use-angle=swiftshader', '--no-first-run',
+    '--disable-quic', '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+});
+let page = context.pages()[0] ?? await context.newPage();
+const pageErrors = [];
+const watch = (p) => {
+  p.on('pageerror', (e) => { pageErrors.push(e.message); console.error(`page error: ${e.message}`); });
+  p.on('console', (m) => { if (m.type() === 'error') console.error(`page console: ${m.text()}`); });
+};
+watch(page);
+await page.goto('about:blank');
+console.log('browser ready');
+
+const lines = createInterface({ input: process.stdin });
+const it = lines[Symbol.asyncIterator]();
+const url = (await it.next()).value?.trim();
+const adminPassword = (await it.next()).value?.trim();
+lines.close();
+
+let passed = 0;
+let failed = 0;
+const shot = async (name, p = page) => {
+  if (shotDir) await p.screenshot({ path: join(shotDir, `${name}.png`) }).catch((e) => console.error(`screenshot ${name}: ${e.message}`));
+};
+
+/** What the page shows now: state, link, user, alarms, joints and the last log lines. */
+async function seen(p = page) {
+  return p.evaluate(() => {
+    const text = (sel) => document.querySelector(sel)?.textContent.trim() ?? '(missing)';
+    const joints = [0, 1, 2, 3, 4, 5].map((j) => text(`#joint-${j}`)).join(' | ');
+    const alarms = [...document.querySelectorAll('#alarm-list tr')].map((r) => r.textContent.trim()).join(' / ');
+    const log = [...document.querySelectorAll('#log li')].slice(0, 12).map((li) => li.textContent.trim());
+    const view = window.modarmView ? JSON.stringify(window.modarmView.jointValues().map((v) => +(v * 180 / Math.PI).toFixed(2))) : '(none)';
+    return `url ${location.pathname}; state ${text('#state')}; link ${text('#link')}; user ${text('#user')}; `
+      + `faults ${text('#faults')}; telemetry ${text('#telemetry-seq')}; joints ${joints}; 3D ${view}; `
+      + `notice ${text('#notice')}; alarms ${alarms}\nlog (newest first):\n  ${log.join('\n  ')}`;
+  }).catch((e) => `(page not readable: ${e.message})`);
+}
+
+/** Runs one step; a failed step is reported and the next ones still run, unless it is `critical`. */
+async function step(name, fn, critical = false) {
+  try {
+    await fn();
+    passed++;
+    console.log(`step: ${name} ok`);
+  } catch (e) {
+    failed++;
+    console.error(`step: ${name} FAILED: ${e.message.split('\n')[0]}`);
+    console.error(`the page showed: ${await seen()}`);
+    await shot(`failed-${name.replace(/[^a-z0-9]+/gi, '-')}`);
+    if (critical) throw e;
+  }
+}
+
+const stateIs = (s, timeout = 15000, p = page) => p.waitForFunction(
+  (want) => document.querySelector('#state')?.textContent.trim() === want, s, { timeout });
+const readJoint = (j) => page.evaluate((k) => parseFloat(document.querySelector(`#joint-${k}`).textContent), j);
+const logHas = (re, timeout = 10000, p = page) => p.waitForFunction(
+  (src) => [...document.querySelectorAll('#log li')].some((li) => new RegExp(src).test(li.textContent)), re, { timeout });
+
+async function login(p, user, password) {
+  await p.goto(`${url}/`);
+  await p.waitForURL(/\/login/, { timeout: 15000 });
+  await p.fill('#login-user', user);
+  await p.fill('#login-password', password);
+  await p.click('#btn-login');
+}
+
+try {
+  if (!url) throw new Error('no console URL on stdin');
+  if (!adminPassword) throw new Error('no admin password on stdin');
+
+  await step('wrong password refused', async () => {
+    await login(page, 'admin', `${adminPassword}-wrong`);
+    await page.waitForFunction(() => (document.querySelector('#login-error')?.textContent.trim() ?? '') !== '', null, { timeout: 10000 });
+    if (!/\/login/.test(page.url())) throw new Error(`a wrong password reached ${page.url()}`);
+    await shot('login-refused');
+  });
+
+  await step('log in', async () => {
+    await login(page, 'admin', adminPassword);
+    await page.waitForURL((u) => !/\/login/.test(u.pathname), { timeout: 15000 });
+    await page.waitForFunction(() => /admin/.test(document.querySelector('#user')?.textContent ?? ''), null, { timeout: 15000 });
+    await stateIs('disabled', 30000);
+  }, true);
+
+  await step('3D view loads the arm', async () => {
+    await page.waitForFunction(() => window.modarmView && window.modarmView.jointValues().length === 6, null, { timeout: 20000 });
+  });
+
+  await step('enable', async () => {
+    await page.click('#btn-enable');
+    await stateIs('enabled');
+    await shot('operate-enabled');
+  }, true);
+
+  await step('jog a joint and see the readout change', async () => {
+    const before = await readJoint(0);
+    await page.selectOption('#jog-frame', 'joint');
+    await page.selectOption('#jog-step', '0');
+    await page.fill('#jog-speed', '30');
+    const button = page.locator('#jog-plus-0');
+    const box = await button.boundingBox();
+    await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+    await page.mouse.down();
+    // Hold until the readout moved by a degree (or time out).
+    await page.waitForFunction((b) => parseFloat(document.querySelector('#joint-0').textContent) > b + 1, before, { timeout: 15000 });
+    await page.mouse.up();
+    await stateIs('enabled', 10000);
+    const after = await readJoint(0);
+    // Released: the joint stays where it stopped.
+    await page.waitForTimeout(500);
+    const settled = await readJoint(0);
+    console.log(`jog: J1 ${before}° -> ${after}° (settled ${settled}°)`);
+    if (Math.abs(settled - after) > 1) throw new Error(`J1 went on moving after release: ${after}° then ${settled}°`);
+  });
+
+  const target = [20, -60, 45, 10, 30, -15];
+  await step('MoveJ and the 3D view follows', async () => {
+    for (let j = 0; j < 6; j++) await page.fill(`#movej-${j}`, String(target[j]));
+    await page.fill('#movej-speed', '0.3');
+    await page.click('#btn-movej');
+    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.05), target, { timeout: 30000 });
+    await page.waitForFunction((t) => {
+      const v = window.modarmView.jointValues();
+      return v.length === t.length && t.every((deg, j) => Math.abs(v[j] * 180 / Math.PI - deg) < 0.05);
+    }, target, { timeout: 10000 });
+    const shown = await page.evaluate(() => window.modarmView.jointValues());
+    console.log(`3D view joint values (°): ${shown.map((v) => (v / DEG).toFixed(2)).join(', ')}`);
+    await shot('operate-after-movej');
+  });
+
+  const first = [20, -60, 45, 10, 30, -15];
+  const second = [0, -30, 30, 0, 20, 0];
+  await step('teach two waypoints', async () => {
+    await page.click('#tab-programs');
+    await page.click('#btn-program-new');
+    await page.fill('#program-name', 'e2e-two-points');
+    await page.fill('#teach-speed', '0.5');
+    await page.click('#btn-teach');
+    await page.click('#tab-operate');
+    for (let j = 0; j < 6; j++) await page.fill(`#movej-${j}`, String(second[j]));
+    await page.click('#btn-movej');
+    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.05), second, { timeout: 30000 });
+    await page.click('#tab-programs');
+    await page.click('#btn-teach');
+    await page.waitForSelector('#wp-row-1');
+    const taught = await page.inputValue('#wp-target-0');
+    if (taught.split(',').map(Number).some((v, j) => Math.abs(v - first[j]) > 0.05)) throw new Error(`waypoint 1 is ${taught}, not the pose it was taught at`);
+  });
+
+  await step('save and load the program', async () => {
+    await page.click('#btn-program-save');
+    await logHas('program e2e-two-points saved');
+    // Load it back from the server to prove it was stored.
+    await page.click('#btn-program-new');
+    await page.waitForSelector('#wp-row-0', { state: 'detached' });
+    await page.selectOption('#program-list', 'e2e-two-points');
+    await page.click('#btn-program-load');
+    await page.waitForSelector('#wp-row-1');
+    await shot('programs');
+  });
+
+  await step('run the program', async () => {
+    await page.click('#btn-program-run');
+    await page.waitForFunction(() => !/running/.test(document.querySelector('#program-status').textContent), null, { timeout: 10000 });
+    const status = await page.textContent('#program-status');
+    if (/not run/.test(status)) throw new Error(`run_program: ${status}`);
+    // The arm goes to the first waypoint, then back to the second, where it stops.
+    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.5), first, { timeout: 30000 });
+    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.05), second, { timeout: 30000 });
+  });
+
+  await step('emergency stop (Escape) and its alarm', async () => {
+    await page.click('#tab-alarms');
+    await page.keyboard.press('Escape');
+    await stateIs('emergency_stop');
+    await page.waitForSelector('#alarm-list .alarm-row', { timeout: 10000 });
+    await shot('alarms-estop');
+    await page.click('#btn-estop-release').catch(() => {});
+  });
+
+  await step('plots and builder views render', async () => {
+    await page.click('#tab-plots');
+    await page.waitForSelector('#plot-q canvas', { timeout: 10000 });
+    await page.waitForTimeout(500);
+    await shot('plots');
+    await page.click('#tab-builder');
+    await shot('builder');
+  });
+
+  await step("a viewer's move is refused", async () => {
+    await page.click('#tab-users');
+    await page.fill('#new-user-name', 'e2e-viewer');
+    await page.fill('#new-user-password', 'viewer-pass-1');
+    await page.selectOption('#new-user-role', 'viewer');
+    await page.click('#btn-user-add');
+    await logHas('user e2e-viewer added');
+    await shot('users');
+    // A second browser would cost another Chromium start on this machine: log out and in instead.
+    await page.click('#btn-logout');
+    await page.waitForURL(/\/login/, { timeout: 10000 });
+    await page.fill('#login-user', 'e2e-viewer');
+    await page.fill('#login-password', 'viewer-pass-1');
+    await page.click('#btn-login');
+    await page.waitForURL((u) => !/\/login/.test(u.pathname), { timeout: 15000 });
+    await page.waitForFunction(() => /viewer/.test(document.querySelector('#user')?.textContent ?? ''), null, { timeout: 15000 });
+    await page.waitForFunction(() => document.querySelector('#telemetry-seq')?.textContent.startsWith('#'), null, { timeout: 15000 });
+    await page.click('#btn-movej-current');
+    await page.click('#btn-movej');
+    await logHas('move_j #\\d+ failed: unauthorized');
+    await shot('viewer-refused');
+  });
+} catch (e) {
+  if (failed === 0) {
+    failed++;
+    console.error(`console-ui failed: ${e.message}`);
+    console.error(`the page showed: ${await seen()}`);
+  }
+}
+if (pageErrors.length) console.error(`page errors seen: ${pageErrors.join(' | ')}`);
+await context.close();
+console.log(`console-ui: ${passed} passed, ${failed} failed`);
+process.exit(failed ? 1 : 0);
