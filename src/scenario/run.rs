@@ -328,7 +328,10 @@ impl<'a> Runner<'a> {
                         Ok(())
                     }
                     Err(refusal) => {
-                        let code = refusal["error"]["code"].as_str().unwrap_or("(no code)");
+                        let code = refusal["error"]["code"]
+                            .as_str()
+                            .or(refusal["code"].as_str())
+                            .unwrap_or("(no code)");
                         if expect == EXPECT_OK || expect != code {
                             bail!("hello refused ({refusal}), expected {expect}");
                         }
@@ -812,6 +815,9 @@ async fn modbus(
 ) -> anyhow::Result<()> {
     use tokio_modbus::client::{Reader, Writer};
     use tokio_modbus::prelude::*;
+    if ![3, 4, 6, 16, 23].contains(&function) {
+        return raw_modbus(addr, function, expect).await;
+    }
     let sa: std::net::SocketAddr = addr.parse().context("motion-ctrl's Modbus address")?;
     let mut ctx = tokio::time::timeout(Duration::from_secs(5), tcp::connect_slave(sa, Slave(1)))
         .await
@@ -837,13 +843,7 @@ async fn modbus(
                     .read_write_multiple_registers(address, count, address, values)
                     .await
                     .map(|r| r.map(drop)),
-                f => ctx
-                    .call(Request::Custom(
-                        f,
-                        std::borrow::Cow::Owned(vec![0, 0, 0, 1]),
-                    ))
-                    .await
-                    .map(|r| r.map(drop)),
+                _ => unreachable!("sent raw above"),
             }
         };
         tokio::time::timeout(Duration::from_secs(5), call)
@@ -865,6 +865,28 @@ async fn modbus(
             "function {function} at {address}: exception {:02} ({code:?}), expected {e:02}",
             u8::from(code)
         ),
+    }
+}
+
+/// A request with a function code tokio-modbus has no call for, as raw
+/// Modbus TCP: MBAP header (transaction 1, protocol 0, length, unit 1), the
+/// function code and four zero bytes; the answer must be that function's exception.
+async fn raw_modbus(addr: &str, function: u8, expect: Option<u8>) -> anyhow::Result<()> {
+    let mut s = tokio::net::TcpStream::connect(addr)
+        .await
+        .with_context(|| format!("cannot connect to motion-ctrl's Modbus server at {addr}"))?;
+    s.write_all(&[0, 1, 0, 0, 0, 6, 1, function, 0, 0, 0, 0])
+        .await?;
+    let mut head = [0u8; 9];
+    tokio::time::timeout(Duration::from_secs(5), s.read_exact(&mut head))
+        .await
+        .map_err(|_| anyhow!("motion-ctrl did not answer function {function} within 5 s"))?
+        .with_context(|| format!("motion-ctrl closed the connection on function {function}"))?;
+    let (fc, code) = (head[7], head[8]);
+    match expect {
+        Some(e) if fc == function | 0x80 && code == e => Ok(()),
+        Some(e) => bail!("function {function}: answered function {fc:#04x} code {code:02}, expected exception {e:02}"),
+        None => bail!("function {function} has no call here; expect its exception"),
     }
 }
 
