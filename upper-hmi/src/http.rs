@@ -85,6 +85,19 @@ pub fn router(state: AppState) -> Router {
                 .put(crate::programs::put)
                 .delete(crate::programs::delete),
         )
+        .route("/api/sim", get(crate::sim::info))
+        .route("/api/sim/state", get(crate::sim::state))
+        .route("/api/sim/force", post(crate::sim::force))
+        .route("/api/sim/obstacles", post(crate::sim::add_obstacle))
+        .route(
+            "/api/sim/obstacles/{id}",
+            axum::routing::delete(crate::sim::remove_obstacle),
+        )
+        .route(
+            "/api/sim/faults",
+            post(crate::sim::add_fault).delete(crate::sim::clear_faults),
+        )
+        .route("/api/sim/payload", post(crate::sim::payload))
         .route("/ws", get(ws))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))

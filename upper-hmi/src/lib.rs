@@ -22,6 +22,7 @@ pub mod link;
 pub mod outbox;
 pub mod programs;
 pub mod requests;
+pub mod sim;
 pub mod store;
 
 use std::future::Future;
