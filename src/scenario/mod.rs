@@ -107,6 +107,13 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
         .collect::<anyhow::Result<Vec<_>>>()?;
     std::fs::create_dir_all(&a.logs)
         .with_context(|| format!("cannot create the log folder {}", a.logs.display()))?;
+    // The fault proxies carry the master's 2 ms Modbus cycle: they get the
+    // services' real-time priority where the machine allows it (threads
+    // started from here on inherit it), else they run as they are.
+    let _ = std::process::Command::new("chrt")
+        .args(["-f", "-p", "20", &std::process::id().to_string()])
+        .stderr(std::process::Stdio::null())
+        .status();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -73,6 +73,20 @@ impl<'a> Runner<'a> {
             self.connect("op", "operator", None, None)
                 .await?
                 .map_err(|e| anyhow!("the operator link was refused: {e}"))?;
+            // The system is up when master-pc has its Modbus link (through a
+            // proxy that takes a moment longer).
+            let c = self.client("op")?;
+            let up = c
+                .until(Duration::from_secs(20), |s| {
+                    s.telemetry
+                        .as_ref()
+                        .filter(|t| t["state"] != "disconnected")
+                        .map(|_| ())
+                })
+                .await;
+            if up.is_none() {
+                bail!("master-pc did not reach motion-ctrl within 20 s of the start");
+            }
         }
         for (i, step) in s.steps.iter().enumerate() {
             self.step(step)
