@@ -15,6 +15,7 @@
 pub mod api;
 pub mod assets;
 pub mod auth;
+pub mod builder;
 pub mod console;
 pub mod http;
 pub mod hub;

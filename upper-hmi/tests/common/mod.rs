@@ -50,6 +50,11 @@ pub struct FakeMaster {
 
 impl FakeMaster {
     pub async fn start() -> FakeMaster {
+        FakeMaster::start_with(assembly()).await
+    }
+
+    /// A fake master whose welcome names `assembly`.
+    pub async fn start_with(assembly: AssemblyInfo) -> FakeMaster {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (tx, seen) = mpsc::unbounded_channel();
@@ -59,7 +64,13 @@ impl FakeMaster {
             let mut conn = 0;
             while let Ok((stream, _)) = listener.accept().await {
                 conn += 1;
-                tokio::spawn(fake_connection(conn, stream, tx.clone(), drop2.clone()));
+                tokio::spawn(fake_connection(
+                    conn,
+                    stream,
+                    tx.clone(),
+                    drop2.clone(),
+                    assembly.clone(),
+                ));
             }
         });
         FakeMaster {
@@ -132,6 +143,7 @@ pub async fn fake_connection(
     stream: TcpStream,
     seen: mpsc::UnboundedSender<Seen>,
     drop_link: Arc<Notify>,
+    assembly: AssemblyInfo,
 ) {
     let (read, mut write) = stream.into_split();
     let mut lines = BufReader::new(read).lines();
@@ -160,7 +172,7 @@ pub async fn fake_connection(
         server: "fake-master 0.0.0".into(),
         session: format!("s{conn}"),
         role: Role::Operator,
-        assembly: assembly(),
+        assembly,
     });
     if write
         .write_all(hmi::to_line(&welcome).as_bytes())
