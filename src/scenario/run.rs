@@ -884,13 +884,20 @@ async fn modbus(
 
 /// A request with a function code tokio-modbus has no call for, as raw
 /// Modbus TCP: MBAP header (transaction 1, protocol 0, length, unit 1), the
-/// function code and four zero bytes; the answer must be that function's exception.
+/// function code and a well-formed body; the answer must be that function's exception.
 async fn raw_modbus(addr: &str, function: u8, expect: Option<u8>) -> anyhow::Result<()> {
     let mut s = tokio::net::TcpStream::connect(addr)
         .await
         .with_context(|| format!("cannot connect to motion-ctrl's Modbus server at {addr}"))?;
-    s.write_all(&[0, 1, 0, 0, 0, 6, 1, function, 0, 0, 0, 0])
-        .await?;
+    // A well-formed body for the function, so that only the function is wrong.
+    let body: &[u8] = match function {
+        17 => &[],                 // report server id: no data
+        43 => &[0x0E, 0x01, 0x00], // read device identification, basic, from object 0
+        _ => &[0, 0, 0, 1],        // address 0, quantity 1
+    };
+    let mut frame = vec![0, 1, 0, 0, 0, 2 + body.len() as u8, 1, function];
+    frame.extend_from_slice(body);
+    s.write_all(&frame).await?;
     let mut head = [0u8; 9];
     tokio::time::timeout(Duration::from_secs(5), s.read_exact(&mut head))
         .await
