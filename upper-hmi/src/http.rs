@@ -202,6 +202,11 @@ async fn metrics(State(app): State<AppState>) -> Response {
         Counters::get(&c.telemetry_stale_dropped),
     )
     .counter(
+        "modarm_hmi_telemetry_decimated_total",
+        "Telemetry samples not sent to browsers to keep to --telemetry-hz.",
+        Counters::get(&c.telemetry_decimated),
+    )
+    .counter(
         "modarm_hmi_requests_forwarded_total",
         "Browser requests forwarded to master-pc.",
         Counters::get(&c.requests_forwarded),

@@ -6,6 +6,7 @@
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use axum::extract::ws::Utf8Bytes;
 use proto::hmi::AssemblyInfo;
@@ -16,6 +17,57 @@ use crate::console::{ConsoleMessage, ConsoleWelcome, LinkState};
 use crate::outbox::Outbox;
 use crate::requests::{BrowserId, CommandAudit};
 use crate::store::{AuditEntry, AuditLog};
+
+/// Telemetry rate to browsers unless configured (`--telemetry-hz`): enough for a smooth 3D view and plots.
+pub const DEFAULT_TELEMETRY_HZ: f64 = 30.0;
+
+/// Picks which of the master's telemetry samples go to browsers, for a lower display rate.
+///
+/// Samples arrive at the master's rate (50 Hz by default); a sample is passed
+/// on once its slot is due, so that 50 Hz in gives 30 Hz out as three of every
+/// five samples, and a rate at or above the master's passes every sample.
+#[derive(Debug, Clone)]
+pub struct Decimator {
+    /// Time between samples passed on.
+    period: Duration,
+    /// When the next sample may be passed on; `None` before the first.
+    next_due: Option<Instant>,
+}
+
+impl Decimator {
+    /// Early arrival still accepted for a slot: the master's own cycle jitter.
+    const SLACK: Duration = Duration::from_millis(2);
+
+    /// A decimator passing at most `hz` samples per second (every sample for an infinite `hz`).
+    pub fn new(hz: f64) -> Decimator {
+        Decimator {
+            period: Duration::try_from_secs_f64(1.0 / hz).unwrap_or(Duration::ZERO),
+            next_due: None,
+        }
+    }
+
+    /// Whether the sample arriving at `now` is passed on.
+    pub fn pass(&mut self, now: Instant) -> bool {
+        match self.next_due {
+            Some(due) if now + Self::SLACK < due => false,
+            Some(due) => {
+                let next = due + self.period;
+                // After a gap (link down, a stalled master) start again from now
+                // instead of letting a burst of samples catch up.
+                self.next_due = Some(if next + self.period < now {
+                    now + self.period
+                } else {
+                    next
+                });
+                true
+            }
+            None => {
+                self.next_due = Some(now + self.period);
+                true
+            }
+        }
+    }
+}
 
 /// Ordered messages a browser may have waiting before it counts as too slow.
 pub const OUTBOX_CAPACITY: usize = 256;
@@ -73,6 +125,8 @@ pub struct Counters {
     pub requests_forwarded: AtomicU64,
     /// master-pc responses routed back to their browser.
     pub responses_relayed: AtomicU64,
+    /// Telemetry samples not sent to browsers to keep to the display rate.
+    pub telemetry_decimated: AtomicU64,
     /// Requests answered `unavailable` because the link was down or dropped.
     pub requests_unavailable: AtomicU64,
     /// Browser messages refused as malformed.
@@ -119,6 +173,8 @@ pub struct Hub {
     occupancy: tokio::sync::watch::Sender<usize>,
     /// Where completed browser commands are recorded; `None` in unit tests.
     audit: Option<AuditLog>,
+    /// Which telemetry samples go to browsers.
+    decimator: Mutex<Decimator>,
 }
 
 impl Hub {
@@ -138,7 +194,14 @@ impl Hub {
             counters: Counters::default(),
             occupancy: tokio::sync::watch::Sender::new(0),
             audit: None,
+            decimator: Mutex::new(Decimator::new(DEFAULT_TELEMETRY_HZ)),
         }
+    }
+
+    /// The same hub, sending browsers at most `hz` telemetry samples per second.
+    pub fn with_telemetry_hz(self, hz: f64) -> Self {
+        *lock(&self.decimator) = Decimator::new(hz);
+        self
     }
 
     /// The same hub, recording every completed browser command in `audit`.
@@ -245,10 +308,15 @@ impl Hub {
         }
     }
 
-    /// Offers a telemetry message to every browser (latest value wins) and keeps it for `/api/state`.
+    /// Keeps a telemetry message for `/api/state` and new browsers, and offers it
+    /// to every browser (latest value wins) when the display rate allows.
     pub fn publish_telemetry(&self, msg: &ConsoleMessage) {
         let text = encode(msg);
         *lock(&self.latest_telemetry) = Some(text.clone());
+        if !lock(&self.decimator).pass(Instant::now()) {
+            Counters::bump(&self.counters.telemetry_decimated);
+            return;
+        }
         for (_, slot) in self.slots() {
             Counters::bump(&self.counters.messages_to_browsers);
             if slot.offer_telemetry(text.clone()) {
@@ -334,6 +402,25 @@ mod tests {
     }
 
     #[test]
+    fn fifty_hertz_in_gives_thirty_out_and_a_gap_does_not_burst() {
+        let mut d = Decimator::new(30.0);
+        let t0 = Instant::now();
+        let passed = (0..50)
+            .filter(|i| d.pass(t0 + Duration::from_millis(20 * i)))
+            .count();
+        assert_eq!(passed, 30);
+        // A second of silence, then samples again: one passes, not a catch-up burst.
+        let t1 = t0 + Duration::from_secs(2);
+        let burst = (0..3)
+            .filter(|i| d.pass(t1 + Duration::from_millis(*i)))
+            .count();
+        assert_eq!(burst, 1);
+        // At the master's rate or above every sample passes.
+        let mut all = Decimator::new(50.0);
+        assert!((0..100).all(|i| all.pass(t0 + Duration::from_millis(20 * i))));
+    }
+
+    #[test]
     fn a_new_browser_gets_the_welcome_first() {
         let hub = Hub::new("127.0.0.1:7100");
         let (_, slot) = hub.attach(None);
@@ -367,7 +454,7 @@ mod tests {
 
     #[test]
     fn telemetry_goes_to_every_browser_and_is_forgotten_when_the_link_drops() {
-        let hub = Hub::new("m:1");
+        let hub = Hub::new("m:1").with_telemetry_hz(f64::INFINITY);
         let (_, sa) = hub.attach(None);
         let (_, sb) = hub.attach(None);
         kinds(&sa);

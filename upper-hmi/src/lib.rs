@@ -63,6 +63,10 @@ pub struct Config {
     /// database has no administrator (DESIGN.md §5); ignored otherwise.
     #[arg(long, env = "MODARM_ADMIN_PASSWORD", hide_env_values = true)]
     pub admin_password: Option<AdminPassword>,
+    /// Telemetry samples per second sent to each browser (1 to 500), taken
+    /// from master-pc's stream; at or above master-pc's rate every sample goes.
+    #[arg(long, env = "MODARM_HMI_TELEMETRY_HZ", default_value_t = hub::DEFAULT_TELEMETRY_HZ)]
+    pub telemetry_hz: f64,
 }
 
 impl Config {
@@ -81,6 +85,7 @@ impl Config {
             sim_url: None,
             data_dir: Some(dir),
             admin_password: Some(AdminPassword(Self::TEST_ADMIN_PASSWORD.to_string())),
+            telemetry_hz: hub::DEFAULT_TELEMETRY_HZ,
         }
     }
 
@@ -171,6 +176,12 @@ pub enum Error {
         /// The value given.
         url: String,
     },
+    /// `--telemetry-hz` is out of range.
+    #[error("--telemetry-hz {hz} is outside 1 to 500; set --telemetry-hz or MODARM_HMI_TELEMETRY_HZ, e.g. 30")]
+    TelemetryHz {
+        /// The value given.
+        hz: f64,
+    },
     /// The HTTP server failed while serving.
     #[error("upper-hmi http server on {addr} failed: {source}; restart the console")]
     Serve {
@@ -211,6 +222,11 @@ impl Server {
         if !is_host_port(&config.master) {
             return Err(Error::MasterAddr {
                 addr: config.master.clone(),
+            });
+        }
+        if !(config.telemetry_hz.is_finite() && (1.0..=500.0).contains(&config.telemetry_hz)) {
+            return Err(Error::TelemetryHz {
+                hz: config.telemetry_hz,
             });
         }
         if let Some(url) = &config.sim_url {
@@ -272,7 +288,11 @@ impl Server {
         } = self;
         let cancel = CancellationToken::new();
         let audit = store::AuditLog::start(store.clone());
-        let hub = Arc::new(Hub::new(&config.master).with_audit(audit.clone()));
+        let hub = Arc::new(
+            Hub::new(&config.master)
+                .with_audit(audit.clone())
+                .with_telemetry_hz(config.telemetry_hz),
+        );
         // Every task holds a clone of `done`; when the last one is dropped,
         // `all_done.recv()` returns None and shutdown is complete (mini-redis).
         let (done, mut all_done) = mpsc::channel::<()>(1);

@@ -348,3 +348,39 @@ async fn the_console_holds_the_operator_role_only_while_a_browser_is_connected()
     );
     console.stop().await;
 }
+
+#[tokio::test]
+async fn browsers_get_telemetry_at_the_configured_rate_not_the_masters() {
+    let master = FakeMaster::start().await;
+    let mut config = Config::for_test(master.addr.to_string(), TOKEN);
+    // The fake master streams at 50 Hz; at 2 Hz most samples must be skipped.
+    config.telemetry_hz = 2.0;
+    let console = Console::start_with(config).await;
+    let mut b = console.browser().await;
+    b.wait_link_up().await;
+    let first = b.next_of("telemetry").await["seq"].as_u64().unwrap();
+    let second = b.next_of("telemetry").await["seq"].as_u64().unwrap();
+    let third = b.next_of("telemetry").await["seq"].as_u64().unwrap();
+    assert!(
+        second >= first + 2 && third >= second + 2,
+        "seqs {first} {second} {third}"
+    );
+    // /api/state always has the newest sample, not the last one sent to browsers.
+    let (_, body) = console.get("/api/state").await;
+    let state: Value = serde_json::from_str(&body).unwrap();
+    assert!(state["seq"].as_u64().unwrap() >= third);
+    let (_, metrics) = console.get("/metrics").await;
+    let decimated: u64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("modarm_hmi_telemetry_decimated_total "))
+        .expect("the decimation counter")
+        .parse()
+        .unwrap();
+    assert!(decimated >= 2, "{metrics}");
+
+    let mut config = Config::for_test(master.addr.to_string(), TOKEN);
+    config.telemetry_hz = 0.0;
+    let e = Server::bind(config).await.unwrap_err();
+    assert!(e.to_string().contains("--telemetry-hz"), "{e}");
+    console.stop().await;
+}
