@@ -24,6 +24,8 @@ pub const DEVICE_TYPE: u32 = 0x0002_0192;
 pub const VENDOR_ID: u32 = 0x004D_4152;
 /// TPDO2 goes out on every this many SYNCs.
 pub const TPDO2_EVERY: u32 = 10;
+/// Plant steps after which the torque filter dumps without a SYNC.
+const TORQUE_DUMP_STEPS: u32 = 200;
 /// Time the power-off brake takes to engage or release, µs.
 pub const BRAKE_DELAY_US: Micros = 10_000;
 /// Default heartbeat producer time (0x1017), ms.
@@ -305,6 +307,15 @@ pub struct Drive {
     limit_active: bool,
     /// Last sensor readings, reported in PDOs and SDO reads.
     sense: Sense,
+    /// Sum of the torque readings of the plant steps since the last SYNC
+    /// and their count: the torque channel's anti-aliasing filter (an
+    /// integrate-and-dump, as a sigma-delta converter decimates) averages
+    /// the disc over the SYNC period, so a TPDO's torque and the travel
+    /// between two TPDO positions cover the same interval.
+    torque_sum: f64,
+    torque_steps: u32,
+    /// The torque averaged over the last SYNC period, N·m: what 0x6077 reports.
+    torque_mean: f64,
     /// The SDO server channel.
     sdo: SdoServer,
     /// RPDO1 frames of the wrong length, ignored and counted.
@@ -349,6 +360,9 @@ impl Drive {
             following_error: false,
             limit_active: false,
             sense: Sense::default(),
+            torque_sum: 0.0,
+            torque_steps: 0,
+            torque_mean: 0.0,
             sdo: SdoServer::new(),
             malformed: 0,
             booted: false,
@@ -363,6 +377,7 @@ impl Drive {
             (self.sense, self.conditions, self.malformed, self.torque_on);
         *self = fresh;
         self.sense = sense;
+        self.torque_mean = sense.torque;
         self.malformed = malformed;
         self.conditions = conditions;
         // A reset while the motor holds the joint keeps holding until the brake does.
@@ -557,6 +572,11 @@ impl Drive {
     }
 
     fn on_sync(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
+        if self.torque_steps > 0 {
+            self.torque_mean = self.torque_sum / f64::from(self.torque_steps);
+            self.torque_sum = 0.0;
+            self.torque_steps = 0;
+        }
         if let Some(last) = self.last_sync {
             let period = now.saturating_sub(last);
             if (100..=100_000).contains(&period) {
@@ -592,7 +612,7 @@ impl Drive {
     }
 
     fn torque_per_mille(&self) -> i16 {
-        let pm = (self.sense.torque / self.spec.rated_torque * 1000.0).round();
+        let pm = (self.torque_mean / self.spec.rated_torque * 1000.0).round();
         pm.clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
     }
 
@@ -729,6 +749,12 @@ impl Drive {
         self.state = Cia402State::QuickStopActive;
     }
 
+    /// Replaces what the sensors read until the next step: the readings
+    /// latched at a SYNC that fell between two plant steps.
+    pub fn latch_sense(&mut self, sense: Sense) {
+        self.sense = sense;
+    }
+
     /// Advances the drive by one plant step of `dt` seconds ending at `now`.
     pub fn step(
         &mut self,
@@ -738,6 +764,14 @@ impl Drive {
         out: &mut Vec<CanFrame>,
     ) -> Actuation {
         self.sense = sense;
+        self.torque_sum += sense.torque;
+        self.torque_steps += 1;
+        if self.syncs == 0 || self.torque_steps >= TORQUE_DUMP_STEPS {
+            // No SYNC yet, or none for a long time: the filter dumps by itself.
+            self.torque_mean = self.torque_sum / f64::from(self.torque_steps);
+            self.torque_sum = 0.0;
+            self.torque_steps = 0;
+        }
         if !self.booted {
             return Actuation {
                 torque: 0.0,

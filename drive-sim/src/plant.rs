@@ -285,6 +285,19 @@ impl Plant {
         }
     }
 
+    /// What joint `j`'s sensors read `offset_s` seconds from the plant's
+    /// current time (either way, within a few steps): the encoders at the
+    /// position the joint's velocity carries it to, the rest as now.
+    pub fn sense_at(&self, j: usize, offset_s: f64) -> Sense {
+        let mut s = self.sense(j);
+        let q = self.q[j] + self.dq[j] * offset_s;
+        let t = &self.train[j];
+        let motor_step = std::f64::consts::TAU / (MOTOR_ENCODER_COUNTS * t.gear_ratio);
+        s.counts = rad_to_counts(q);
+        s.motor_position = (q / motor_step).round() * motor_step;
+        s
+    }
+
     /// Advances one step under the drives' commands and external joint torques `tau_ext`.
     pub fn step(&mut self, commands: &[Actuation], tau_ext: &[f64]) {
         let n = self.n;
@@ -402,9 +415,14 @@ impl Plant {
             }
             self.dq[i] = v1;
             self.q[i] += v1 * dt;
-            // The torque disc sits between the gear and the link: it carries
-            // the drive train's torque less what accelerates the rotor.
-            let out = train_torque[i] + brake_torque[i] - t.armature * ddq[i];
+            // The torque disc sits between the gear output and the link: it
+            // carries what the drive train passes on to the link, that is the
+            // motor torque less gear friction, the brake's torque (the brake
+            // sits on the motor side) and what accelerates the rotor. A wrench
+            // on the link acts beyond the disc, so it shows up only through
+            // the link's motion: τ_sensor = M_link·q̈ + c + g − τ_ext.
+            let out = train_torque[i] - tau_ext.get(i).copied().unwrap_or(0.0) + brake_torque[i]
+                - t.armature * ddq[i];
             let noise = t.noise * gaussian(&mut self.rng);
             self.tau_sensor[i] = (out + noise).clamp(-t.sensor_range, t.sensor_range);
         }
@@ -491,6 +509,24 @@ mod tests {
         }
         assert_eq!(p.q(), &q0[..]);
         assert!(p.dq().iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn a_wrench_on_the_link_shows_in_the_torque_disc_as_a_deviation_from_the_model() {
+        // Held by its brakes the arm does not move, so the disc carries the
+        // link's gravity load less what pushes the link: g − τ_ext.
+        let mut p = plant();
+        let cmd = hold(p.dof());
+        let g = p.assembly().gravity_torques(p.q());
+        let push = [0.0, 12.0, -5.0, 0.0, 2.0, 0.0];
+        for _ in 0..200 {
+            p.step(&cmd, &push);
+        }
+        for j in 0..6 {
+            let expect = g[j] - push[j];
+            let got = p.tau_sensor()[j];
+            assert!((got - expect).abs() < 0.3, "joint {j}: {got} vs {expect}");
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 
 use kinematics::{rpy_from_rotation, Assembly, Payload};
 use nalgebra::Vector3;
-use proto::canopen::CanFrame;
+use proto::canopen::{CanFrame, Cob};
 use proto::hmi::TcpPose;
 use proto::sim::{
     FaultRequest, ForceRequest, ObstacleRequest, PayloadRequest, PlantJoint, PlantState,
@@ -99,6 +99,23 @@ impl Simulator {
             d.on_frame(frame, self.now, out);
             self.injector.filter_outgoing(node, out, start);
         }
+    }
+
+    /// Takes in one frame from the bus like [`Simulator::on_frame`]; a SYNC
+    /// is sampled `sample_offset_s` seconds from the plant's current time,
+    /// the instant the drives' clocks, locked to the SYNC period, put it at.
+    pub fn on_frame_sampled(
+        &mut self,
+        frame: &CanFrame,
+        sample_offset_s: f64,
+        out: &mut Vec<CanFrame>,
+    ) {
+        if Cob::of(frame) == Cob::Sync && sample_offset_s != 0.0 {
+            for (i, d) in self.drives.iter_mut().enumerate() {
+                d.latch_sense(self.plant.sense_at(i, sample_offset_s));
+            }
+        }
+        self.on_frame(frame, out);
     }
 
     /// Advances one fixed step; frames the drives send on their own (heartbeats, EMCY) go to `out`.
@@ -264,7 +281,7 @@ impl Simulator {
 mod tests {
     use super::*;
     use proto::canopen::{
-        counts_to_rad, rad_to_counts, sync_frame, Cob, NmtCommand, NmtState, Rpdo1, Tpdo1,
+        counts_to_rad, rad_to_counts, sync_frame, NmtCommand, NmtState, Rpdo1, Tpdo1,
     };
 
     /// Runs a minimal master against the simulator for `cycles` 2 ms bus cycles.
