@@ -76,6 +76,11 @@ pub struct CycleInput {
     pub nodes: [NodeInput; MAX_JOINTS],
     /// Bits of every frame seen on the bus since the previous cycle.
     pub bus_bits: u64,
+    /// Bus periods since the previous cycle: 1, or more when the cycle
+    /// thread was late and skipped periods. The feedback's cycle counter
+    /// advances by it, so that it counts bus periods, the time base the
+    /// master differentiates positions on (0 counts as 1).
+    pub periods: u16,
 }
 
 /// Everything the update step writes.
@@ -277,7 +282,7 @@ impl Cycle {
 
     /// One bus cycle: reads `input`, writes `out`.
     pub fn update(&mut self, input: &CycleInput, out: &mut CycleOutput) {
-        self.counter = self.counter.wrapping_add(1);
+        self.counter = self.counter.wrapping_add(input.periods.max(1));
         self.load.push(input.bus_bits);
         let sp = &input.setpoints;
         let cmd = sp.command;
@@ -700,6 +705,23 @@ mod tests {
                 self.step();
             }
         }
+    }
+
+    #[test]
+    fn the_cycle_counter_counts_bus_periods_including_skipped_ones() {
+        let mut r = Rig::new(1);
+        r.step();
+        let c0 = r.out.feedback.cycle;
+        r.input.periods = 1;
+        r.step();
+        assert_eq!(r.out.feedback.cycle, c0.wrapping_add(1));
+        // The cycle thread was late and skipped two periods.
+        r.input.periods = 3;
+        r.step();
+        assert_eq!(r.out.feedback.cycle, c0.wrapping_add(4));
+        r.input.periods = 0;
+        r.step();
+        assert_eq!(r.out.feedback.cycle, c0.wrapping_add(5));
     }
 
     #[test]

@@ -97,6 +97,7 @@ impl SyncProducer {
             // answer with TPDO1), then what arrived during the last period.
             self.send(&sync_frame());
             self.image.take_input(start, &mut input);
+            input.periods = u16::try_from(1 + behind).unwrap_or(u16::MAX);
             // Update: pure, no I/O.
             self.cycle.update(&input, &mut out);
             // Write: the RPDO1s, applied by the drives at the next SYNC, and the feedback block.
