@@ -11,13 +11,27 @@
 use kinematics::{Assembly, Payload, GRAVITY};
 use proto::modbus::MAX_JOINTS;
 
-/// Threshold of the largest module, N·m, where `--collision-threshold-nm` is given without a better value in mind.
+/// Threshold of the largest module by default, N·m (robot makers' collision
+/// stops sit at 10–20 N·m on the big joints).
 pub const DEFAULT_THRESHOLD_NM: f64 = 15.0;
 /// No joint's threshold is below this, N·m: the model's error on a small
 /// wrist joint (unmodelled cable and following error) stays under it.
 pub const MIN_THRESHOLD_NM: f64 = 2.0;
 /// Time constant of the observer (1/K), s.
-pub const FILTER_S: f64 = 0.015;
+pub const FILTER_S: f64 = 0.025;
+/// Updates in a row over the threshold that make a collision.
+pub const CONFIRM_UPDATES: u8 = 2;
+/// Samples in a row at most left out as displaced in time: on a third the
+/// observer restarts from it, so nothing is hidden for long.
+const MAX_SKIPPED: u8 = 2;
+/// Position deviation from the last velocity always accepted, rad (about
+/// eight counts of a 19-bit encoder: the drives' tracking ripple).
+const DISPLACED_FLOOR_RAD: f64 = 1.0e-4;
+/// Share of a cycle's travel a sample may be off before it is taken as
+/// sampled at another time.
+const DISPLACED_FRACTION: f64 = 0.1;
+/// Acceleration always accepted between two samples, rad/s².
+const DISPLACED_ACCEL: f64 = 100.0;
 
 /// A detected collision.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,8 +45,10 @@ pub struct Collision {
 }
 
 /// Per-joint thresholds: `largest` on the module with the highest rated
-/// torque, the others scaled by their rated torque, never below
-/// [`MIN_THRESHOLD_NM`].
+/// torque, the others scaled by the square root of their rated torque's
+/// share (a joint's model error grows slower than its size: 15 N·m on a
+/// 90 N·m module gives 10 on a 40 N·m one and 5.5 on a 12 N·m wrist), never
+/// below [`MIN_THRESHOLD_NM`].
 pub fn thresholds(a: &Assembly, largest: f64) -> [f64; MAX_JOINTS] {
     let top = a
         .joints()
@@ -42,7 +58,7 @@ pub fn thresholds(a: &Assembly, largest: f64) -> [f64; MAX_JOINTS] {
     let mut t = [f64::INFINITY; MAX_JOINTS];
     for (slot, j) in t.iter_mut().zip(a.joints()) {
         *slot = if top > 0.0 {
-            (largest * j.rated_torque / top).max(MIN_THRESHOLD_NM.min(largest))
+            (largest * (j.rated_torque / top).sqrt()).max(MIN_THRESHOLD_NM.min(largest))
         } else {
             largest
         };
@@ -50,12 +66,82 @@ pub fn thresholds(a: &Assembly, largest: f64) -> [f64; MAX_JOINTS] {
     t
 }
 
+/// How the collision stop is set up: `--collision-threshold-nm`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ThresholdSetting {
+    /// No stop: the estimate is only reported.
+    Off,
+    /// This threshold on the largest module, the others scaled ([`thresholds`]).
+    Largest(f64),
+    /// One threshold per joint, N·m, base first.
+    PerJoint(Vec<f64>),
+}
+
+impl std::str::FromStr for ThresholdSetting {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("off") {
+            return Ok(ThresholdSetting::Off);
+        }
+        let values = s
+            .split(',')
+            .map(|v| {
+                v.trim()
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|t| t.is_finite() && *t > 0.0)
+                    .ok_or_else(|| {
+                        format!(
+                            "{v:?} is not a positive torque in N·m; give one value for the largest \
+                             module (e.g. 15), one per joint separated by commas (e.g. \
+                             15,15,10,5,5,5), or off"
+                        )
+                    })
+            })
+            .collect::<Result<Vec<f64>, String>>()?;
+        Ok(if values.len() == 1 {
+            ThresholdSetting::Largest(values[0])
+        } else {
+            ThresholdSetting::PerJoint(values)
+        })
+    }
+}
+
+impl ThresholdSetting {
+    /// The per-joint thresholds for `a` (infinite for `Off`), or why they do not fit it.
+    pub fn resolve(&self, a: &Assembly) -> Result<[f64; MAX_JOINTS], String> {
+        match self {
+            ThresholdSetting::Off => Ok([f64::INFINITY; MAX_JOINTS]),
+            ThresholdSetting::Largest(t) => Ok(thresholds(a, *t)),
+            ThresholdSetting::PerJoint(v) => {
+                if v.len() != a.dof() {
+                    return Err(format!(
+                        "{} thresholds given for the {} joints of {}; give one per joint or a single value",
+                        v.len(),
+                        a.dof(),
+                        a.name()
+                    ));
+                }
+                let mut t = [f64::INFINITY; MAX_JOINTS];
+                t[..v.len()].copy_from_slice(v);
+                Ok(t)
+            }
+        }
+    }
+}
+
 /// The external-torque estimator (a De Luca momentum observer) and threshold check.
 #[derive(Debug, Clone)]
 pub struct CollisionDetector {
     /// Per-joint thresholds, N·m.
     thresholds: [f64; MAX_JOINTS],
-    /// The observer's residual: the filtered external torque estimate, N·m.
+    /// The observer's residual r: the measured torque less what the model
+    /// explains, filtered, N·m. The torque discs sit between gear and link,
+    /// so they read M·q̈ + c + g − τ_ext and r tends to −τ_ext.
+    residual: [f64; MAX_JOINTS],
+    /// The external torque estimate −r, N·m: positive pushes the joint positive.
     tau_ext: [f64; MAX_JOINTS],
     /// The load at the flange the model includes.
     payload: Payload,
@@ -68,6 +154,25 @@ pub struct CollisionDetector {
     /// Updates since the start: the velocity needs one previous position,
     /// the momentum's start one velocity.
     samples: u8,
+    /// Velocity of the last update taken in, rad/s.
+    v_prev: [f64; MAX_JOINTS],
+    /// Halfway between the last two positions taken in, rad.
+    q_mid_prev: [f64; MAX_JOINTS],
+    /// Torques of the last update taken in, N·m.
+    tau_prev: [f64; MAX_JOINTS],
+    /// Time of samples left out since the last update taken in, s.
+    pending_dt: f64,
+    /// Samples left out in a row.
+    skipped: u8,
+    /// Samples left out since the start.
+    displaced_total: u64,
+    /// Restarts because the feedback lost its time base.
+    restarts: u64,
+    /// The readings of the last call, taken in or not.
+    q_seen: [f64; MAX_JOINTS],
+    tau_seen: [f64; MAX_JOINTS],
+    /// Updates in a row each joint's estimate has been over its threshold.
+    over: [u8; MAX_JOINTS],
 }
 
 impl CollisionDetector {
@@ -75,12 +180,23 @@ impl CollisionDetector {
     pub fn new(thresholds: [f64; MAX_JOINTS], payload: Payload) -> Self {
         Self {
             thresholds,
+            residual: [0.0; MAX_JOINTS],
             tau_ext: [0.0; MAX_JOINTS],
             payload,
             q_prev: [0.0; MAX_JOINTS],
             p0: [0.0; MAX_JOINTS],
             integral: [0.0; MAX_JOINTS],
             samples: 0,
+            v_prev: [0.0; MAX_JOINTS],
+            q_mid_prev: [0.0; MAX_JOINTS],
+            tau_prev: [0.0; MAX_JOINTS],
+            pending_dt: 0.0,
+            skipped: 0,
+            displaced_total: 0,
+            restarts: 0,
+            q_seen: [f64::NAN; MAX_JOINTS],
+            tau_seen: [f64::NAN; MAX_JOINTS],
+            over: [0; MAX_JOINTS],
         }
     }
 
@@ -98,6 +214,8 @@ impl CollisionDetector {
     /// or a gap in the feedback).
     pub fn reset(&mut self) {
         self.samples = 0;
+        self.over = [0; MAX_JOINTS];
+        self.residual = [0.0; MAX_JOINTS];
         self.tau_ext = [0.0; MAX_JOINTS];
     }
 
@@ -125,32 +243,82 @@ impl CollisionDetector {
         let n = a.dof();
         if self.samples == 0 {
             self.q_prev[..n].copy_from_slice(&q[..n]);
+            self.q_mid_prev[..n].copy_from_slice(&q[..n]);
+            self.v_prev = [0.0; MAX_JOINTS];
+            self.pending_dt = 0.0;
+            self.skipped = 0;
         }
+        let dt = dt + self.pending_dt;
+        let repeated = q[..n] == self.q_seen[..n] && tau[..n] == self.tau_seen[..n];
+        self.q_seen[..n].copy_from_slice(&q[..n]);
+        self.tau_seen[..n].copy_from_slice(&tau[..n]);
+        if self.samples >= 2 && repeated && self.skipped < MAX_SKIPPED {
+            // The very same readings again: motion-ctrl published its cycle
+            // before any drive's TPDO of it came (noise alone never repeats
+            // every torque); the next block brings the sample.
+            self.skipped += 1;
+            self.pending_dt = dt;
+            return None;
+        }
+        if self.samples >= 2 && self.displaced(&q[..n], dt) {
+            self.displaced_total += 1;
+            if self.skipped < MAX_SKIPPED {
+                // Not taken in: the next sample covers this interval too.
+                self.skipped += 1;
+                self.pending_dt = dt;
+                return None;
+            }
+            // The feedback has lost its time base (a stall of a service
+            // along the chain): start afresh from this sample. A push that
+            // goes on is seen again within a few time constants.
+            self.restarts += 1;
+            self.reset();
+            self.q_prev[..n].copy_from_slice(&q[..n]);
+            self.q_mid_prev[..n].copy_from_slice(&q[..n]);
+            self.v_prev = [0.0; MAX_JOINTS];
+        }
+        self.skipped = 0;
+        self.pending_dt = 0.0;
+        // The velocity from two samples is their interval's mean velocity:
+        // the momentum is taken halfway between them, and what changes it
+        // from one such midpoint to the next is the bias at the sample in
+        // between and the torque over that span (see below).
         let mut dq = [0.0; MAX_JOINTS];
-        for ((d, now), before) in dq.iter_mut().zip(&q[..n]).zip(&self.q_prev) {
-            *d = (now - before) / dt;
+        let mut q_mid = [0.0; MAX_JOINTS];
+        let mut dq_at_prev = [0.0; MAX_JOINTS];
+        for j in 0..n {
+            dq[j] = (q[j] - self.q_prev[j]) / dt;
+            q_mid[j] = 0.5 * (q[j] + self.q_prev[j]);
+            dq_at_prev[j] = 0.5 * (dq[j] + self.v_prev[j]);
         }
         let zero = [0.0; MAX_JOINTS];
         let mut p = [0.0; MAX_JOINTS];
-        self.mass_times(a, &q[..n], &dq[..n], &mut p[..n]);
+        self.mass_times(a, &q_mid[..n], &dq[..n], &mut p[..n]);
         let mut p_before = [0.0; MAX_JOINTS];
-        let q_prev = self.q_prev;
-        self.mass_times(a, &q_prev[..n], &dq[..n], &mut p_before[..n]);
-        // g + C·q̇ in one RNEA pass.
+        let q_mid_before = self.q_mid_prev;
+        self.mass_times(a, &q_mid_before[..n], &dq[..n], &mut p_before[..n]);
+        // g + C·q̇ at the previous sample in one RNEA pass.
         let mut bias = [0.0; MAX_JOINTS];
+        let q_prev = self.q_prev;
         a.rnea_into(
-            &q[..n],
-            &dq[..n],
+            &q_prev[..n],
+            &dq_at_prev[..n],
             &zero[..n],
             &self.payload,
             GRAVITY,
             &mut bias[..n],
         );
+        let tau_prev = self.tau_prev;
         self.q_prev[..n].copy_from_slice(&q[..n]);
+        self.q_mid_prev = q_mid;
+        self.tau_prev[..n].copy_from_slice(&tau[..n]);
+        self.v_prev = dq;
         if self.samples < 2 {
             self.p0 = p;
             self.integral = [0.0; MAX_JOINTS];
+            self.residual = [0.0; MAX_JOINTS];
             self.tau_ext = [0.0; MAX_JOINTS];
+            self.over = [0; MAX_JOINTS];
             self.samples += 1;
             return None;
         }
@@ -159,9 +327,28 @@ impl CollisionDetector {
         for j in 0..n {
             let mdot_dq = (p[j] - p_before[j]) / dt;
             let beta = bias[j] - mdot_dq;
-            self.integral[j] += (tau[j] - beta - self.tau_ext[j]) * dt;
-            self.tau_ext[j] = k * (self.integral[j] - (p[j] - self.p0[j]));
-            if hit.is_none() && self.tau_ext[j].abs() > self.thresholds[j] {
+            // Each torque sample is the disc's mean over the interval it
+            // ends; the two around the previous sample cover the interval
+            // between the two velocity midpoints.
+            let torque = 0.5 * (tau[j] + tau_prev[j]);
+            self.integral[j] += (torque - beta - self.residual[j]) * dt;
+            self.residual[j] = k * (self.integral[j] - (p[j] - self.p0[j]));
+            let before = self.tau_ext[j];
+            self.tau_ext[j] = -self.residual[j];
+            // Over the threshold on two updates in a row, the same way round:
+            // a single sample's error (one feedback block off by a fraction
+            // of a cycle) is not taken for a collision; a push is, one cycle
+            // after it crossed.
+            let over = self.tau_ext[j].abs() > self.thresholds[j];
+            let same_way = before * self.tau_ext[j] > 0.0;
+            self.over[j] = if !over {
+                0
+            } else if same_way {
+                self.over[j].saturating_add(1)
+            } else {
+                1
+            };
+            if hit.is_none() && self.over[j] >= CONFIRM_UPDATES {
                 hit = Some(Collision {
                     joint: j,
                     torque: self.tau_ext[j],
@@ -170,6 +357,37 @@ impl CollisionDetector {
             }
         }
         hit
+    }
+
+    /// Whether positions `q`, `dt` after the last ones taken in, were
+    /// sampled at another time than the bus cycles say: the drives latch
+    /// their encoders at the SYNC, but a TPDO that reaches motion-ctrl late
+    /// or a drive that serves a SYNC late puts a sample of another instant
+    /// into a block, and differentiating it would read as a torque spike of
+    /// K·M·q̇·(its time error)/dt. Every joint that moves tells the same
+    /// story then; an arm that is really pushed departs from its velocity by
+    /// far less than a fraction of a cycle's travel within one cycle.
+    fn displaced(&self, q: &[f64], dt: f64) -> bool {
+        q.iter()
+            .zip(&self.q_prev)
+            .zip(&self.v_prev)
+            .any(|((now, before), v)| {
+                let predicted = before + v * dt;
+                let allowed = DISPLACED_FLOOR_RAD
+                    + DISPLACED_FRACTION * v.abs() * dt
+                    + 0.5 * DISPLACED_ACCEL * dt * dt;
+                (now - predicted).abs() > allowed
+            })
+    }
+
+    /// Feedback samples found displaced in time, since the start.
+    pub fn displaced_samples(&self) -> u64 {
+        self.displaced_total
+    }
+
+    /// Restarts of the observer because feedback lost its time base.
+    pub fn restarts(&self) -> u64 {
+        self.restarts
     }
 }
 
@@ -194,10 +412,40 @@ mod tests {
             .map(|j| j.rated_torque)
             .fold(0.0, f64::max);
         for (j, joint) in a.joints().iter().enumerate() {
-            let expect = (15.0 * joint.rated_torque / top).max(MIN_THRESHOLD_NM);
+            let expect = (15.0 * (joint.rated_torque / top).sqrt()).max(MIN_THRESHOLD_NM);
             assert!((t[j] - expect).abs() < 1e-12);
         }
         assert_eq!(t.iter().take(6).cloned().fold(0.0, f64::max), 15.0);
+    }
+
+    #[test]
+    fn threshold_settings_parse_and_fit_the_assembly() {
+        let a = arm();
+        let t = "15"
+            .parse::<ThresholdSetting>()
+            .unwrap()
+            .resolve(&a)
+            .unwrap();
+        assert_eq!(t[0], 15.0);
+        assert!((t[2] - 10.0).abs() < 1e-9, "{}", t[2]);
+        assert!(t[3] > 5.0 && t[3] < 6.0, "{}", t[3]);
+        let per = "15, 15,10,5,5,4".parse::<ThresholdSetting>().unwrap();
+        assert_eq!(per.resolve(&a).unwrap()[5], 4.0);
+        assert!("off"
+            .parse::<ThresholdSetting>()
+            .unwrap()
+            .resolve(&a)
+            .unwrap()[0]
+            .is_infinite());
+        let e = "15,x".parse::<ThresholdSetting>().unwrap_err();
+        assert!(e.contains("\"x\""), "{e}");
+        assert!("-3".parse::<ThresholdSetting>().is_err());
+        let e = "15,15"
+            .parse::<ThresholdSetting>()
+            .unwrap()
+            .resolve(&a)
+            .unwrap_err();
+        assert!(e.contains("6 joints"), "{e}");
     }
 
     /// Moves the arm on a smooth path and feeds the observer the torques the
@@ -223,7 +471,8 @@ mod tests {
             for j in 0..6 {
                 tau[j] -= a.joints()[j].armature * ddq[j];
                 if k >= from {
-                    tau[j] += push[j];
+                    // A push on the link acts beyond the disc: the disc reads less.
+                    tau[j] -= push[j];
                 }
             }
             if let Some(c) = d.update(&a, &q, &tau, DT) {
@@ -252,8 +501,44 @@ mod tests {
         let (k, c) = hit.expect("detected");
         assert_eq!(c.joint, 1);
         assert!(c.torque > c.threshold);
-        // 30 N·m crosses 15 N·m after ln 2 time constants (about 10 ms).
-        assert!((500..=508).contains(&k), "{k}");
+        // 30 N·m crosses 15 N·m after ln 2 time constants (about 17 ms,
+        // 9 cycles), and the collision is the next update.
+        assert!((505..=514).contains(&k), "{k}");
+    }
+
+    #[test]
+    fn a_block_sampled_off_its_cycle_is_left_out_and_no_collision() {
+        // Every 150 cycles one block carries positions and torques sampled
+        // 1.5 cycles late (a late TPDO): differentiated as if on time, that
+        // is a spike of K·M·q̇·1.5 on the big joints.
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let mut worst: f64 = 0.0;
+        for k in 0..1500 {
+            let late = if k % 150 == 75 { 1.5 * DT } else { 0.0 };
+            let t = k as f64 * DT + late;
+            let mut q = [0.0; 6];
+            let mut dq = [0.0; 6];
+            let mut ddq = [0.0; 6];
+            for j in 0..6 {
+                // About 1 rad/s peak on every joint.
+                let w = 3.0 + j as f64 * 0.2;
+                q[j] = Q[j] + 0.35 * (w * t).sin();
+                dq[j] = 0.35 * w * (w * t).cos();
+                ddq[j] = -0.35 * w * w * (w * t).sin();
+            }
+            let mut tau = [0.0; 6];
+            a.rnea_into(&q, &dq, &ddq, &a.payload(), GRAVITY, &mut tau);
+            for j in 0..6 {
+                tau[j] -= a.joints()[j].armature * ddq[j];
+            }
+            assert_eq!(d.update(&a, &q, &tau, DT), None, "cycle {k}");
+            if k > 10 {
+                worst = worst.max(d.tau_ext()[..6].iter().fold(0.0, |m, v| m.max(v.abs())));
+            }
+        }
+        assert!(d.displaced_samples() >= 8, "{}", d.displaced_samples());
+        assert!(worst < 3.0, "{worst}");
     }
 
     #[test]

@@ -12,7 +12,7 @@ use proto::modbus::{to_micro, CommandWord, Feedback, Setpoints, MAX_JOINTS};
 use serde_json::{json, Value};
 
 use crate::cartesian::{LineMotion, LinePlan};
-use crate::collision::{thresholds, CollisionDetector};
+use crate::collision::CollisionDetector;
 use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
 use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
@@ -175,20 +175,15 @@ pub struct Controller {
 }
 
 impl Controller {
-    /// A controller in `disconnected` for `assembly` with `planner`'s limits;
-    /// `collision_threshold` (N·m) applies to the largest module, the others
-    /// scale by rated torque (see [`thresholds`]); `None` estimates the
-    /// external torque without stopping on it.
+    /// A controller in `disconnected` for `assembly` with `planner`'s limits
+    /// and per-joint collision thresholds (N·m; infinite ones never stop).
     pub fn new(
         assembly: Arc<Assembly>,
         planner: Planner,
-        collision_threshold: Option<f64>,
+        collision_thresholds: [f64; MAX_JOINTS],
     ) -> Self {
         let dof = planner.dof();
-        let collision = CollisionDetector::new(
-            collision_threshold.map_or([f64::INFINITY; MAX_JOINTS], |t| thresholds(&assembly, t)),
-            assembly.payload(),
-        );
+        let collision = CollisionDetector::new(collision_thresholds, assembly.payload());
         Self {
             assembly,
             dof,
@@ -517,6 +512,7 @@ impl Controller {
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
+    use crate::collision::thresholds;
     use proto::canopen::Cia402State;
     use proto::hmi::ErrorCode;
     use proto::modbus::{JointFeedback, StatusWord};
@@ -525,7 +521,7 @@ mod tests {
 
     fn controller() -> Controller {
         let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
-        Controller::new(Arc::new(a.clone()), Planner::new(&a), Some(15.0))
+        Controller::new(Arc::new(a.clone()), Planner::new(&a), thresholds(&a, 15.0))
     }
 
     /// A field level that follows the written setpoints at once.

@@ -34,6 +34,7 @@ use tokio::net::TcpListener;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
+use crate::collision::ThresholdSetting;
 use crate::controller::Controller;
 use crate::cycle::CycleTask;
 use crate::ledger::RequestLedger;
@@ -68,13 +69,14 @@ pub struct Config {
     /// How long `enable` waits for every drive to reach Operation enabled, ms.
     #[arg(long, env = "MODARM_MASTER_ENABLE_TIMEOUT_MS", default_value_t = 5000)]
     pub enable_timeout_ms: u64,
-    /// Collision threshold of the largest joint module, N·m (15 is the
-    /// usual choice): a filtered external torque estimate over it is a
-    /// protective stop. Smaller modules get it scaled by their rated torque,
-    /// at least 2 N·m. Unset, the estimate is computed and reported but does
-    /// not stop the arm (see the warning at start).
-    #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM")]
-    pub collision_threshold_nm: Option<f64>,
+    /// Collision stop: the threshold of the largest joint module in N·m
+    /// (the others get it scaled by the square root of their rated torque's
+    /// share, at least 2 N·m), or one threshold per joint separated by
+    /// commas, or `off` to report the external torque estimate without
+    /// stopping on it. A filtered estimate over its joint's threshold in
+    /// position mode is a protective stop.
+    #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM", default_value = "15")]
+    pub collision_threshold_nm: ThresholdSetting,
 }
 
 impl Config {
@@ -89,7 +91,9 @@ impl Config {
             cycle_us: 2000,
             telemetry_hz: 50.0,
             enable_timeout_ms: 5000,
-            collision_threshold_nm: Some(crate::collision::DEFAULT_THRESHOLD_NM),
+            collision_threshold_nm: ThresholdSetting::Largest(
+                crate::collision::DEFAULT_THRESHOLD_NM,
+            ),
         }
     }
 }
@@ -134,6 +138,14 @@ pub enum Error {
         /// The range and what to do.
         why: &'static str,
     },
+    /// The collision thresholds do not fit the assembly.
+    #[error("master-pc: --collision-threshold-nm {value} does not fit: {why}")]
+    Threshold {
+        /// The setting given.
+        value: String,
+        /// What was wrong and what to do.
+        why: String,
+    },
     /// The HTTP server failed while serving.
     #[error("master-pc HTTP server on {addr} failed: {source}")]
     Http {
@@ -151,6 +163,8 @@ pub struct MasterPc {
     config: Config,
     /// The arm.
     assembly: Arc<Assembly>,
+    /// Per-joint collision thresholds, N·m.
+    collision_thresholds: [f64; proto::modbus::MAX_JOINTS],
     /// NDJSON listener.
     listener: TcpListener,
     /// HTTP listener.
@@ -177,20 +191,18 @@ impl MasterPc {
                 why: "give a rate from 0 to 500 Hz (default 50)",
             });
         }
-        if let Some(t) = config
-            .collision_threshold_nm
-            .filter(|t| !(t.is_finite() && *t > 0.0))
-        {
-            return Err(Error::Invalid {
-                flag: "--collision-threshold-nm",
-                value: t.to_string(),
-                why: "give a positive torque in N·m for the largest module (default 15)",
-            });
-        }
         let assembly = Assembly::load(&config.assembly).map_err(|source| Error::Assembly {
             name: config.assembly.clone(),
             source,
         })?;
+        let collision_thresholds =
+            config
+                .collision_threshold_nm
+                .resolve(&assembly)
+                .map_err(|why| Error::Threshold {
+                    value: format!("{:?}", config.collision_threshold_nm),
+                    why,
+                })?;
         let listener = TcpListener::bind(&config.listen)
             .await
             .map_err(|source| Error::Bind {
@@ -210,6 +222,7 @@ impl MasterPc {
         Ok(MasterPc {
             config,
             assembly: Arc::new(assembly),
+            collision_thresholds,
             listener,
             http,
         })
@@ -240,14 +253,19 @@ impl MasterPc {
             dof = self.assembly.dof(),
             "master-pc serving"
         );
-        if self.config.collision_threshold_nm.is_none() {
-            tracing::warn!("collision detection does not stop the arm: no --collision-threshold-nm given; tau_ext is reported in telemetry only");
+        if self.config.collision_threshold_nm == ThresholdSetting::Off {
+            tracing::warn!("collision detection does not stop the arm (--collision-threshold-nm off); tau_ext is reported in telemetry only");
+        } else {
+            tracing::info!(
+                thresholds_nm = ?&self.collision_thresholds[..self.assembly.dof()],
+                "collision stop on"
+            );
         }
         let metrics = Arc::new(Metrics::default());
         let controller = Controller::new(
             self.assembly.clone(),
             Planner::new(&self.assembly),
-            self.config.collision_threshold_nm,
+            self.collision_thresholds,
         );
         let (snap_tx, snap_rx) = watch::channel(controller.snapshot());
         let (cmd_tx, cmd_rx) = mpsc::channel(64);

@@ -130,7 +130,11 @@ mod tests {
     #[test]
     fn telemetry_carries_pose_drive_names_and_faults() {
         let a = Assembly::builtin("paper-6dof").unwrap();
-        let mut c = Controller::new(std::sync::Arc::new(a.clone()), Planner::new(&a), Some(15.0));
+        let mut c = Controller::new(
+            std::sync::Arc::new(a.clone()),
+            Planner::new(&a),
+            crate::collision::thresholds(&a, 15.0),
+        );
         let q = [
             0.0,
             -std::f64::consts::FRAC_PI_2,

@@ -38,7 +38,8 @@ struct Field {
     refuse: bool,
     /// Whether transactions go unanswered (a hung motion-ctrl).
     silent: bool,
-    /// External torque on each joint, N·m (a collision), added to the model's.
+    /// External torque on each joint, N·m (a collision): it acts on the link
+    /// beyond the torque disc, which then reads the model's less it.
     external: [f64; MAX_JOINTS],
     /// The arm, for the torques its sensors read.
     arm: kinematics::Assembly,
@@ -93,7 +94,7 @@ impl Field {
             f.joints[j] = JointFeedback {
                 position: self.pos[j],
                 velocity: 0,
-                torque: ((gj + self.external[j]) * 1e3).round() as i32,
+                torque: ((gj - self.external[j]) * 1e3).round() as i32,
                 drive_status: self.drive[j].status_bits(),
                 drive_error: 0,
             };
