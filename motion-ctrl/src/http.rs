@@ -190,6 +190,11 @@ async fn metrics(State(state): State<HttpState>) -> impl IntoResponse {
         get(&c.bad_pdos),
     )
     .counter(
+        "modarm_motion_ctrl_implausible_pdos_total",
+        "TPDO1s whose position jumped further than the joint can move, dropped.",
+        get(&c.implausible_pdos),
+    )
+    .counter(
         "modarm_motion_ctrl_send_errors_total",
         "Frames that could not be sent.",
         get(&c.send_errors),

@@ -32,6 +32,11 @@ pub struct NodeImage {
     pub last_heartbeat: Option<Instant>,
     /// The NMT state that heartbeat reported.
     pub nmt: Option<NmtState>,
+    /// The last TPDO1 position accepted and when it arrived, for the
+    /// plausibility check of the next one.
+    pub accepted: Option<(i32, Instant)>,
+    /// TPDO1s refused as implausible in a row.
+    pub implausible_run: u32,
 }
 
 /// What the boot task has established about the bus.
@@ -96,6 +101,8 @@ pub struct Counters {
     pub emcy: AtomicU64,
     /// PDOs of the wrong length, dropped.
     pub bad_pdos: AtomicU64,
+    /// TPDO1s whose position jumped further than a joint can move: dropped.
+    pub implausible_pdos: AtomicU64,
     /// Sends that failed on the bus.
     pub send_errors: AtomicU64,
     /// Boot-ups seen.
