@@ -6,7 +6,6 @@
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
 
 use axum::extract::ws::Utf8Bytes;
 use proto::hmi::AssemblyInfo;
@@ -23,46 +22,53 @@ pub const DEFAULT_TELEMETRY_HZ: f64 = 30.0;
 
 /// Picks which of the master's telemetry samples go to browsers, for a lower display rate.
 ///
-/// Samples arrive at the master's rate (50 Hz by default); a sample is passed
-/// on once its slot is due, so that 50 Hz in gives 30 Hz out as three of every
-/// five samples, and a rate at or above the master's passes every sample.
+/// Samples are judged by the master-cycle time stamped in them, not by when
+/// they arrive, so the transport's jitter does not cost slots: 50 Hz in gives
+/// 30 Hz out as three of every five samples, and a rate at or above the
+/// master's passes every sample.
 #[derive(Debug, Clone)]
 pub struct Decimator {
-    /// Time between samples passed on.
-    period: Duration,
-    /// When the next sample may be passed on; `None` before the first.
-    next_due: Option<Instant>,
+    /// Seconds between samples passed on.
+    period: f64,
+    /// Sample time from which the next sample may be passed on; `None` before the first.
+    next_due: Option<f64>,
 }
 
 impl Decimator {
-    /// Early arrival still accepted for a slot: the master's own cycle jitter.
-    const SLACK: Duration = Duration::from_millis(2);
+    /// Early stamps still accepted for a slot (s): rounding of the master's cycle times.
+    const SLACK: f64 = 0.001;
 
     /// A decimator passing at most `hz` samples per second (every sample for an infinite `hz`).
     pub fn new(hz: f64) -> Decimator {
         Decimator {
-            period: Duration::try_from_secs_f64(1.0 / hz).unwrap_or(Duration::ZERO),
+            period: if hz.is_finite() && hz > 0.0 {
+                1.0 / hz
+            } else {
+                0.0
+            },
             next_due: None,
         }
     }
 
-    /// Whether the sample arriving at `now` is passed on.
-    pub fn pass(&mut self, now: Instant) -> bool {
+    /// Whether the sample stamped `time` (s) is passed on.
+    pub fn pass(&mut self, time: f64) -> bool {
         match self.next_due {
-            Some(due) if now + Self::SLACK < due => false,
+            Some(due) if time + Self::SLACK < due && time > due - 2.0 * self.period - 1.0 => false,
             Some(due) => {
                 let next = due + self.period;
-                // After a gap (link down, a stalled master) start again from now
-                // instead of letting a burst of samples catch up.
-                self.next_due = Some(if next + self.period < now {
-                    now + self.period
-                } else {
-                    next
-                });
+                // After a gap (link down, a stalled master) or a clock step back
+                // start again from this sample instead of bursting to catch up.
+                self.next_due = Some(
+                    if next + self.period < time || time < due - self.period - 1.0 {
+                        time + self.period
+                    } else {
+                        next
+                    },
+                );
                 true
             }
             None => {
-                self.next_due = Some(now + self.period);
+                self.next_due = Some(time + self.period);
                 true
             }
         }
@@ -313,7 +319,11 @@ impl Hub {
     pub fn publish_telemetry(&self, msg: &ConsoleMessage) {
         let text = encode(msg);
         *lock(&self.latest_telemetry) = Some(text.clone());
-        if !lock(&self.decimator).pass(Instant::now()) {
+        let time = match msg {
+            ConsoleMessage::Telemetry(t) => t.time,
+            _ => 0.0,
+        };
+        if !lock(&self.decimator).pass(time) {
             Counters::bump(&self.counters.telemetry_decimated);
             return;
         }
@@ -404,20 +414,22 @@ mod tests {
     #[test]
     fn fifty_hertz_in_gives_thirty_out_and_a_gap_does_not_burst() {
         let mut d = Decimator::new(30.0);
-        let t0 = Instant::now();
-        let passed = (0..50)
-            .filter(|i| d.pass(t0 + Duration::from_millis(20 * i)))
+        let t0 = 1.765e9;
+        let passed = (0..500)
+            .filter(|i| d.pass(t0 + 0.02 * f64::from(*i)))
             .count();
-        assert_eq!(passed, 30);
-        // A second of silence, then samples again: one passes, not a catch-up burst.
-        let t1 = t0 + Duration::from_secs(2);
+        assert_eq!(passed, 300);
+        // Two seconds of silence, then samples again: one passes, not a catch-up burst.
+        let t1 = t0 + 12.0;
         let burst = (0..3)
-            .filter(|i| d.pass(t1 + Duration::from_millis(*i)))
+            .filter(|i| d.pass(t1 + 0.001 * f64::from(*i)))
             .count();
         assert_eq!(burst, 1);
+        // A clock stepped back an hour does not stop the stream.
+        assert!(d.pass(t0 - 3600.0));
         // At the master's rate or above every sample passes.
         let mut all = Decimator::new(50.0);
-        assert!((0..100).all(|i| all.pass(t0 + Duration::from_millis(20 * i))));
+        assert!((0..100).all(|i| all.pass(t0 + 0.02 * f64::from(i))));
     }
 
     #[test]
