@@ -774,7 +774,7 @@ async function initBuilder() {
     app.catalog = cat.data;
     const sizes = Object.keys(cat.data.joints || {}).length ? Object.keys(cat.data.joints) : (cat.data.joint_sizes || []).map((s) => s.name || s);
     const links = Array.isArray(cat.data.links) ? cat.data.links.map((l) => l.name || l) : Object.keys(cat.data.links || cat.data.link || {});
-    for (const kind of ['rotary', 'swing']) {
+    for (const kind of cat.data.joint_kinds || ['rotary', 'swing']) {
       for (const s of sizes) select.append(el('option', { value: JSON.stringify({ joint: kind, size: s }), textContent: `joint: ${kind} ${s}` }));
     }
     for (const l of links) select.append(el('option', { value: JSON.stringify({ link: l }), textContent: `link: ${l}` }));
@@ -785,7 +785,7 @@ async function initBuilder() {
     for (const a of items) {
       const name = typeof a === 'string' ? a : a.name;
       const opt = el('option', { value: name, textContent: name });
-      opt.dataset.modules = JSON.stringify(a.module || a.modules || []);
+      opt.dataset.modules = JSON.stringify(a.assembly?.modules || a.modules || []);
       base.append(opt);
     }
   }
@@ -832,53 +832,85 @@ function addModule() {
 }
 
 function builderAssembly() {
-  return { name: $('builder-name').value.trim() || 'my-arm', module: app.builderModules };
+  return { name: $('builder-name').value.trim() || 'my-arm', payload_kg: 1.0, modules: app.builderModules };
 }
 
+/** Joint angles for the builder's FK (rad), from the degrees field; zeros when empty. */
+function builderJoints() {
+  const count = app.builderModules.filter((m) => m.joint).length;
+  const text = $('builder-q').value.trim();
+  const q = text ? text.split(',').map((x) => Number.parseFloat(x) / DEG) : new Array(count).fill(0);
+  if (q.length !== count || q.some((v) => !Number.isFinite(v))) {
+    $('builder-result').textContent = `FK needs ${count} joint angles in degrees, comma separated`;
+    return null;
+  }
+  return q;
+}
+
+/** One builder call; the answer, or null after saying what went wrong. */
 async function builderCall(what) {
   if (!app.builderModules.length) { $('builder-result').textContent = 'add modules first (or start from an assembly)'; return null; }
-  const body = { assembly: builderAssembly() };
-  const jointCount = app.builderModules.filter((m) => m.joint).length;
+  const assembly = builderAssembly();
+  let body = assembly;
   if (what === 'fk' || what === 'ik') {
-    const text = $('builder-q').value.trim();
-    const q = text ? text.split(',').map((s) => Number.parseFloat(s) / DEG) : new Array(jointCount).fill(0);
-    if (q.length !== jointCount || q.some((v) => !Number.isFinite(v))) {
-      $('builder-result').textContent = `FK needs ${jointCount} joint angles in degrees, comma separated`;
-      return null;
-    }
-    body.joints = q;
+    const joints = builderJoints();
+    if (!joints) return null;
+    body = { assembly, joints };
   }
   if (what === 'ik') {
+    // IK of the pose FK gives for the angles: every solution that reaches it.
     const fk = await api('POST', '/api/builder/fk', body);
     if (!fk.ok) { $('builder-result').textContent = apiError('FK', fk); return null; }
-    body.target = fk.data.pose || fk.data;
-    delete body.joints;
+    body = { assembly, target: { position: fk.data.position, rpy: fk.data.rpy } };
   }
   const r = await api('POST', `/api/builder/${what}`, body);
   if (!r.ok) { $('builder-result').textContent = apiError(`builder ${what}`, r); return null; }
   return r;
 }
 
+const poseText = (p) => `x ${(p.position[0] * 1000).toFixed(1)}, y ${(p.position[1] * 1000).toFixed(1)}, z ${(p.position[2] * 1000).toFixed(1)} mm; `
+  + `α ${(p.rpy[0] * DEG).toFixed(2)}, β ${(p.rpy[1] * DEG).toFixed(2)}, γ ${(p.rpy[2] * DEG).toFixed(2)}°`;
+
 async function builderAction(what) {
   const r = await builderCall(what === 'view' ? 'urdf' : what);
   if (!r) return;
+  const out = $('builder-result');
   if (what === 'view') {
-    const urdf = typeof r.data === 'string' ? r.data : r.data.urdf;
     try {
-      builderView.load(urdf, []);
-      $('builder-result').textContent = `shown in 3D: ${builderView.jointNames.length} joints (drag to orbit)`;
+      builderView.load(typeof r.data === 'string' ? r.data : r.data.urdf, []);
+      const q = builderJoints();
+      if (q) builderView.setJoints(q);
+      out.textContent = `shown in 3D: ${builderView.jointNames.length} joints (drag to orbit)`;
     } catch (e) {
-      $('builder-result').textContent = `the URDF could not be shown: ${e.message}`;
+      out.textContent = `the URDF could not be shown: ${e.message}`;
     }
     return;
   }
   if (what === 'export') {
-    const text = typeof r.data === 'string' ? r.data : (r.data.toml || r.data.file || JSON.stringify(r.data, null, 2));
+    const text = typeof r.data === 'string' ? r.data : JSON.stringify(r.data, null, 2);
     download(`${builderAssembly().name}.toml`, text, 'application/toml');
-    $('builder-result').textContent = text;
+    out.textContent = text;
     return;
   }
-  $('builder-result').textContent = typeof r.data === 'string' ? r.data : JSON.stringify(r.data, null, 2);
+  if (what === 'check') {
+    out.textContent = r.data.valid
+      ? `valid: ${r.data.dof} joints (${(r.data.joints || []).map((j) => j.name).join(', ')})`
+      : `not valid: ${(r.data.errors || []).join('; ')}`;
+    return;
+  }
+  if (what === 'fk') {
+    out.textContent = `flange: ${poseText(r.data)}${r.data.within_limits === false ? ' (outside the joint limits)' : ''}`;
+    const q = builderJoints();
+    if (q && builderView.robot) builderView.setJoints(q);
+    return;
+  }
+  if (what === 'ik') {
+    const sols = r.data.solutions || [];
+    out.textContent = `${sols.length} IK solution(s) (${r.data.solver || 'solver'}):\n`
+      + sols.map((x, k) => `${k + 1}. ${(x.q || x.joints).map((v) => (v * DEG).toFixed(2)).join(', ')}°${x.within_limits === false ? ' (outside limits)' : ''}`).join('\n');
+    return;
+  }
+  out.textContent = typeof r.data === 'string' ? r.data : JSON.stringify(r.data, null, 2);
 }
 
 function download(name, text, type) {

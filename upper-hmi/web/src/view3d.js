@@ -104,12 +104,12 @@ export class ArmView {
   }
 
   resetView() {
-    this.camera.position.set(1.3, 1.0, 1.3);
+    this.camera.position.set(1.05, 0.85, 1.15);
     if (this.controls) {
-      this.controls.target.set(0, 0.35, 0);
+      this.controls.target.set(0.15, 0.3, 0);
       this.controls.update();
     } else {
-      this.camera.lookAt(0, 0.35, 0);
+      this.camera.lookAt(0.15, 0.3, 0);
     }
     this.dirty = true;
   }
