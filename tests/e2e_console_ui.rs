@@ -76,6 +76,8 @@ fn operator_console_in_chromium() {
         "enable",
         "jog a joint and see the readout change",
         "MoveJ and the 3D view follows",
+        "IK preview lists the solutions and one is the current pose",
+        "a held jog stops when the window loses focus",
         "teach two waypoints",
         "save and load the program",
         "emergency stop (Escape) and its alarm",

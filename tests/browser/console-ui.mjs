@@ -8,7 +8,7 @@
 // of both cores) is over before the control system under test starts.
 // Prints `step: NAME ok` per step, and `console-ui: N passed, M failed` at the end.
 import { chromium } from 'playwright-core';
-import { mkdirSync, mkdtempSync } from 'node:fs';
+import { mkdirSync, mkdtempSync, readFileSync } from 'node:fs';
 import { tmpdir } from 'node:os';
 import { join } from 'node:path';
 import { createInterface } from 'node:readline';
@@ -147,6 +147,9 @@ try {
   await step('MoveJ and the 3D view follows', async () => {
     for (let j = 0; j < 6; j++) await page.fill(`#movej-${j}`, String(target[j]));
     await page.fill('#movej-speed', '0.3');
+    // Before the move starts, the ghost shows its target.
+    const ghost = await page.evaluate(() => window.modarmView.ghostValues());
+    if (!ghost || ghost.some((v, j) => Math.abs(v / DEG - target[j]) > 0.01)) throw new Error(`the ghost shows ${JSON.stringify(ghost)}, not the target`);
     await page.click('#btn-movej');
     await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.05), target, { timeout: 30000 });
     await page.waitForFunction((t) => {
@@ -158,9 +161,49 @@ try {
     await shot('operate-after-movej');
   });
 
+  await step('IK preview lists the solutions and one is the current pose', async () => {
+    await page.click('#btn-movel-current');
+    await page.selectOption('#movel-kind', 'move_p');
+    await page.click('#btn-ik-preview');
+    await page.waitForSelector('#ik-solution-0', { timeout: 15000 });
+    const found = await page.evaluate((t) => [...document.querySelectorAll('#ik-solutions li')].map((li) => li.textContent), target);
+    const near = found.some((text) => {
+      const v = text.match(/-?[0-9.]+(?=°)/g).map(Number);
+      return v.length === 6 && v.every((deg, j) => Math.abs(deg - target[j]) < 0.2);
+    });
+    console.log(`IK preview: ${found.length} solutions`);
+    if (!near) throw new Error(`no IK solution is the current pose: ${found.join(' / ')}`);
+    await page.click('#ik-pick-0');
+    await shot('ik-preview');
+  });
+
+  await step('a held jog stops when the window loses focus', async () => {
+    await page.selectOption('#jog-step', '0');
+    const box = await page.locator('#jog-minus-0').boundingBox();
+    await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+    const before = await readJoint(0);
+    await page.mouse.down();
+    await page.waitForFunction((b) => parseFloat(document.querySelector('#joint-0').textContent) < b - 0.5, before, { timeout: 15000 });
+    await page.evaluate(() => window.dispatchEvent(new Event('blur')));
+    // The button is still held, but the jog stopped.
+    await stateIs('enabled', 10000);
+    const stopped = await readJoint(0);
+    await page.waitForTimeout(600);
+    const later = await readJoint(0);
+    await page.mouse.up();
+    if (Math.abs(later - stopped) > 0.5) throw new Error(`J1 kept moving after the blur: ${stopped}° then ${later}°`);
+    await logHas('jog stopped: the window lost focus');
+  });
+
   const first = [20, -60, 45, 10, 30, -15];
   const second = [0, -30, 30, 0, 20, 0];
   await step('teach two waypoints', async () => {
+    await page.click('#tab-programs');
+    // Back to the first waypoint after the jog.
+    await page.click('#tab-operate');
+    for (let j = 0; j < 6; j++) await page.fill(`#movej-${j}`, String(first[j]));
+    await page.click('#btn-movej');
+    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.05), first, { timeout: 30000 });
     await page.click('#tab-programs');
     await page.click('#btn-program-new');
     await page.fill('#program-name', 'e2e-two-points');
@@ -210,7 +253,12 @@ try {
     await stateIs('emergency_stop');
     await page.waitForSelector('#alarm-list .alarm-row', { timeout: 10000 });
     await shot('alarms-estop');
-    await page.click('#btn-estop-release').catch(() => {});
+    // Acknowledging moves the alarms to the history and resets nothing.
+    await page.click('#btn-ack-all');
+    await page.waitForFunction(() => /no active alarms/.test(document.querySelector('#alarm-list').textContent), null, { timeout: 5000 });
+    await page.waitForFunction(() => /acknowledged: /.test(document.querySelector('#alarm-history').textContent), null, { timeout: 5000 });
+    await page.waitForTimeout(500);
+    await stateIs('emergency_stop', 1000);
   });
 
   await step('simulator: place a table and see it', async () => {
@@ -231,6 +279,10 @@ try {
     await page.waitForSelector('#plot-q canvas', { timeout: 10000 });
     await page.waitForTimeout(500);
     await shot('plots');
+    const [download] = await Promise.all([page.waitForEvent('download', { timeout: 10000 }), page.click('#btn-plot-csv')]);
+    const csv = readFileSync(await download.path(), 'utf8').trim().split('\n');
+    if (!csv[0].startsWith('time_s,j1_q_deg') || csv.length < 10) throw new Error(`the CSV starts ${csv.slice(0, 2).join(' / ')} and has ${csv.length} lines`);
+    console.log(`plots CSV: ${csv.length - 1} samples, ${csv[0].split(',').length} columns`);
   });
 
   await step('builder: start from paper-6dof, check, FK, show in 3D', async () => {

@@ -1032,7 +1032,7 @@ const view = new ArmView($('view3d'), (m) => { $('view-status').textContent = m;
 const builderView = new ArmView($('builder-view'), (m) => { $('builder-result').textContent = m; });
 const plots = new Plots($);
 // For tests and for anyone curious: what the 3D model shows now.
-window.modarmView = { jointValues: () => view.jointValues() };
+window.modarmView = { jointValues: () => view.jointValues(), ghostValues: () => view.ghostValues() };
 
 async function whoAmI() {
   const r = await api('GET', '/api/me');

@@ -168,6 +168,12 @@ export class ArmView {
     return this.jointNames.map((n) => this.robot.joints[n].angle);
   }
 
+  /** The joint values the ghost shows (rad), or null while it is hidden. */
+  ghostValues() {
+    if (!this.ghost || !this.ghost.visible) return null;
+    return this.jointNames.map((n) => this.ghost.joints[n].angle);
+  }
+
   /** Shows a ghost at `q` (rad), or hides it for null. */
   setGhost(q) {
     if (!this.ghost) return;
