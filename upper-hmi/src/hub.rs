@@ -23,7 +23,7 @@ pub const DEFAULT_TELEMETRY_HZ: f64 = 30.0;
 /// Picks which of the master's telemetry samples go to browsers, for a lower display rate.
 ///
 /// Samples are judged by the master-cycle time stamped in them, not by when
-/// they arrive, so the transport's jitter does not cost slots: 50 Hz in gives
+/// they arrive, so the transport's jitter does not cost slots; 50 Hz in gives
 /// 30 Hz out as three of every five samples, and a rate at or above the
 /// master's passes every sample.
 #[derive(Debug, Clone)]
@@ -35,9 +35,6 @@ pub struct Decimator {
 }
 
 impl Decimator {
-    /// Early stamps still accepted for a slot (s): rounding of the master's cycle times.
-    const SLACK: f64 = 0.001;
-
     /// A decimator passing at most `hz` samples per second (every sample for an infinite `hz`).
     pub fn new(hz: f64) -> Decimator {
         Decimator {
@@ -53,7 +50,12 @@ impl Decimator {
     /// Whether the sample stamped `time` (s) is passed on.
     pub fn pass(&mut self, time: f64) -> bool {
         match self.next_due {
-            Some(due) if time + Self::SLACK < due && time > due - 2.0 * self.period - 1.0 => false,
+            // A sample up to half a period early takes its slot: slots advance by
+            // exactly one period, so the rate out stays the configured one however
+            // the master's stamps jitter.
+            Some(due) if time + 0.5 * self.period < due && time > due - 2.0 * self.period - 1.0 => {
+                false
+            }
             Some(due) => {
                 let next = due + self.period;
                 // After a gap (link down, a stalled master) or a clock step back
@@ -419,6 +421,13 @@ mod tests {
             .filter(|i| d.pass(t0 + 0.02 * f64::from(*i)))
             .count();
         assert_eq!(passed, 300);
+        // Stamps jittering by ±4 ms still give 30 Hz.
+        let mut d = Decimator::new(30.0);
+        let jitter = [0.0, 0.004, -0.004, 0.002, -0.003];
+        let passed = (0..500)
+            .filter(|i| d.pass(t0 + 0.02 * f64::from(*i) + jitter[*i as usize % 5]))
+            .count();
+        assert!((299..=301).contains(&passed), "{passed}");
         // Two seconds of silence, then samples again: one passes, not a catch-up burst.
         let t1 = t0 + 12.0;
         let burst = (0..3)
