@@ -96,16 +96,29 @@ services:
   upper-hmi:
     <<: *modarm
     command: ["upper-hmi"]
+    # MODARM_MASTER_TOKEN and MODARM_ADMIN_PASSWORD (the first administrator,
+    # `admin`, created while the console has no administrator).
     env_file: ${MODARM_ENV_FILE:-docker/modarm.env}
     environment:
       MODARM_HMI_LISTEN: 0.0.0.0:8080
       MODARM_MASTER_ADDR: master-pc:7100
-      MODARM_DRIVE_SIM_URL: http://drive-sim:7300
+      # The simulator panel's proxy; the browser never reaches drive-sim itself.
+      MODARM_SIM_URL: http://drive-sim:7300
+      # Users, programs and the audit log (SQLite).
+      MODARM_HMI_DATA: /data
       RUST_LOG: ${RUST_LOG:-info}
+    # The image is FROM scratch and runs as 65534 with nothing writable, so the
+    # console's data directory is mounted here owned by that user. It is a
+    # tmpfs: it survives nothing but the process, which logs everybody out and
+    # recreates `admin` from MODARM_ADMIN_PASSWORD. A persistent named volume
+    # needs /data owned by 65534 in the image (docs/deployment.md).
+    tmpfs:
+      - /data:uid=65534,gid=65534,mode=0700,size=64m
     networks: [hmi, sim]
     ports:
-      # Loopback only by default: the console has no login yet (issue 6). Set
-      # MODARM_HMI_BIND=0.0.0.0 to serve operator stations on the network.
+      # Loopback only by default. The console logs operators in, but it speaks
+      # plain HTTP: put TLS in front of it before serving operator stations on
+      # the network (MODARM_HMI_BIND=0.0.0.0).
       - ${MODARM_HMI_BIND:-127.0.0.1}:${MODARM_HMI_PORT:-8080}:8080
     depends_on:
       master-pc:
@@ -117,7 +130,7 @@ services:
       retries: 3
       start_period: 10s
     # The console only relays: a restarted one reconnects as an observer until
-    # a browser connects, and commands nothing by itself.
+    # a browser logs in and connects, and commands nothing by itself.
     restart: on-failure
 
 networks:

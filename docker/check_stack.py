@@ -8,6 +8,10 @@ namespace with nsenter; the crash kills drive-sim's process by its host pid).
 Prints one `check: PASS name` or `check: FAIL name: why` line per check and
 exits non-zero when any failed.
 
+The console's administrator password comes from --admin-password, else
+MODARM_ADMIN_PASSWORD, else the env file the stack was started with
+(MODARM_ENV_FILE, default docker/modarm.env).
+
 Needs python3-websocket (websocket-client), root (nsenter) and the docker CLI.
 """
 
@@ -18,6 +22,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 
 import websocket  # Debian: python3-websocket
@@ -48,6 +53,45 @@ def http_json(url, timeout=5.0):
         return r.status, json.loads(r.read().decode())
 
 
+def http_post_json(url, body, timeout=10.0):
+    """POSTs JSON: (status, parsed body, Set-Cookie header or None), for 4xx answers too."""
+    req = urllib.request.Request(
+        url,
+        data=json.dumps(body).encode(),
+        headers={"Content-Type": "application/json"},
+        method="POST",
+    )
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return r.status, json.loads(r.read().decode()), r.headers.get("Set-Cookie")
+    except urllib.error.HTTPError as e:
+        text = e.read().decode()
+        try:
+            parsed = json.loads(text)
+        except ValueError:
+            parsed = {"raw": text}
+        return e.code, parsed, e.headers.get("Set-Cookie")
+
+
+def admin_password(given):
+    """The first administrator's password: the flag, the environment, or the stack's env file."""
+    if given:
+        return given
+    if os.environ.get("MODARM_ADMIN_PASSWORD"):
+        return os.environ["MODARM_ADMIN_PASSWORD"]
+    here = os.path.dirname(os.path.abspath(__file__))
+    path = os.environ.get("MODARM_ENV_FILE") or os.path.join(here, "modarm.env")
+    try:
+        with open(path) as f:
+            for line in f:
+                key, _, value = line.strip().partition("=")
+                if key == "MODARM_ADMIN_PASSWORD" and value:
+                    return value
+    except OSError as e:
+        raise CheckFailed(f"cannot read the admin password from {path}: {e}; pass --admin-password") from e
+    raise CheckFailed(f"{path} has no MODARM_ADMIN_PASSWORD; pass --admin-password")
+
+
 def joints(t):
     return [j["q"] for j in t["joints"]]
 
@@ -59,9 +103,10 @@ def at(t, target):
 class Console:
     """One browser's WebSocket to the console: requests by id, the latest telemetry, events."""
 
-    def __init__(self, base):
+    def __init__(self, base, cookie=None):
+        # A browser sends its session cookie and the console's own origin.
         self.ws = websocket.create_connection(
-            base.replace("http://", "ws://") + "/ws", timeout=1.0
+            base.replace("http://", "ws://") + "/ws", timeout=1.0, cookie=cookie, origin=base
         )
         self.telemetry = None
         self.events = []
@@ -217,8 +262,21 @@ def isolation(c, outsider):
         )
 
 
-def scenario(base, c, outsider, nice):
+def ws_refusal(base, cookie=None, origin=None):
+    """The HTTP status /ws answers with (101 when it accepts)."""
+    try:
+        ws = websocket.create_connection(
+            base.replace("http://", "ws://") + "/ws", timeout=5.0, cookie=cookie, origin=origin
+        )
+    except websocket.WebSocketBadStatusException as e:
+        return e.status_code
+    ws.close()
+    return 101
+
+
+def scenario(base, c, outsider, nice, password):
     con = None
+    cookie = None
     for cid in c.values():
         prioritise(cid, nice)
     # Before anything is enabled: the probes cost CPU, and no watchdog runs yet.
@@ -231,13 +289,42 @@ def scenario(base, c, outsider, nice):
 
     step("console /healthz is ok", health)
 
+    def wrong_password():
+        status, body, set_cookie = http_post_json(
+            base + "/api/login", {"user": "admin", "password": password + "-wrong"}
+        )
+        if status != 401 or body.get("error", {}).get("code") != "unauthorized" or set_cookie:
+            raise CheckFailed(f"a wrong password got {status} {body} (cookie {set_cookie!r}), not 401 unauthorized")
+        status = ws_refusal(base, origin=base)
+        if status != 401:
+            raise CheckFailed(f"/ws without a session answered {status}, not 401")
+
+    step("log in: a wrong password is refused, and /ws needs a session", wrong_password)
+
+    def log_in():
+        nonlocal cookie
+        status, body, set_cookie = http_post_json(
+            base + "/api/login", {"user": "admin", "password": password}
+        )
+        if status != 200 or body.get("role") != "admin" or not set_cookie:
+            raise CheckFailed(f"login as admin got {status} {body}")
+        if "HttpOnly" not in set_cookie or "SameSite=Strict" not in set_cookie:
+            raise CheckFailed(f"the session cookie is not HttpOnly and SameSite=Strict: {set_cookie}")
+        cookie = set_cookie.split(";", 1)[0]
+        status = ws_refusal(base, cookie=cookie, origin="http://elsewhere.example")
+        if status != 403:
+            raise CheckFailed(f"/ws from another origin answered {status}, not 403")
+
+    step("log in as admin: a session cookie; /ws from another origin refused", log_in)
+
     def connect():
         nonlocal con
-        con = Console(base)
+        con = Console(base, cookie)
         con.wait("the welcome", lambda x: x.welcome is not None, 10)
+        if con.welcome.get("user") != "admin" or con.welcome.get("role") != "admin":
+            raise CheckFailed(f"the welcome does not say admin/admin: {con.welcome}")
 
-    step("console WebSocket welcomes a browser", connect)
-    print("check: SKIP log in: the console has no login yet (issue 6)", flush=True)
+    step("console WebSocket welcomes the logged-in browser as admin", connect)
 
     step(
         "telemetry through the console: disabled after boot",
@@ -352,15 +439,21 @@ def main():
         default=-10,
         help="niceness for the services' threads (modarm up's default; 0 leaves them alone)",
     )
+    p.add_argument(
+        "--admin-password",
+        help="the console's admin password (default: MODARM_ADMIN_PASSWORD, else MODARM_ENV_FILE's)",
+    )
     a = p.parse_args()
     c = dict(x.split("=", 1) for x in a.container)
     missing = {"upper-hmi", "master-pc", "motion-ctrl", "drive-sim"} - set(c)
     if missing:
         p.error(f"give --container for {sorted(missing)}")
     try:
-        scenario(a.console.rstrip("/"), c, a.outsider, a.nice)
-    except CheckFailed:
-        pass
+        password = admin_password(a.admin_password)
+        scenario(a.console.rstrip("/"), c, a.outsider, a.nice, password)
+    except CheckFailed as e:
+        if not results or results[-1]:
+            report("the scenario could not go on", False, str(e))
     failed = results.count(False)
     print(f"check: {len(results) - failed} passed, {failed} failed", flush=True)
     sys.exit(1 if failed or not results else 0)
