@@ -24,8 +24,10 @@ pub const DEVICE_TYPE: u32 = 0x0002_0192;
 pub const VENDOR_ID: u32 = 0x004D_4152;
 /// TPDO2 goes out on every this many SYNCs.
 pub const TPDO2_EVERY: u32 = 10;
-/// Plant steps after which the torque filter dumps without a SYNC.
-const TORQUE_DUMP_STEPS: u32 = 200;
+/// Plant steps the torque filter can average over.
+const TORQUE_RING: usize = 16;
+/// Without a SYNC for this long, µs, the torque filter's output follows every step.
+const TORQUE_FREE_RUN_US: Micros = 100_000;
 /// Time the power-off brake takes to engage or release, µs.
 pub const BRAKE_DELAY_US: Micros = 10_000;
 /// Default heartbeat producer time (0x1017), ms.
@@ -307,14 +309,19 @@ pub struct Drive {
     limit_active: bool,
     /// Last sensor readings, reported in PDOs and SDO reads.
     sense: Sense,
-    /// Sum of the torque readings of the plant steps since the last SYNC
-    /// and their count: the torque channel's anti-aliasing filter (an
-    /// integrate-and-dump, as a sigma-delta converter decimates) averages
-    /// the disc over the SYNC period, so a TPDO's torque and the travel
-    /// between two TPDO positions cover the same interval.
-    torque_sum: f64,
-    torque_steps: u32,
-    /// The torque averaged over the last SYNC period, N·m: what 0x6077 reports.
+    /// The disc's readings of the last plant steps, a ring: the torque
+    /// channel's anti-aliasing filter averages the disc over the SYNC period
+    /// before each sample (a moving average of one period, as a
+    /// sigma-delta converter decimates), so a TPDO's torque and the travel
+    /// between two TPDO positions cover the same interval, and a ripple at
+    /// the plant's rate averages out whatever the SYNC's phase.
+    torque_ring: [f64; TORQUE_RING],
+    /// Readings in the ring, up to its size.
+    torque_filled: usize,
+    /// Where the next reading goes.
+    torque_next: usize,
+    /// Plant step, µs, from the last step.
+    step_us: f64,
     torque_mean: f64,
     /// The SDO server channel.
     sdo: SdoServer,
@@ -360,8 +367,10 @@ impl Drive {
             following_error: false,
             limit_active: false,
             sense: Sense::default(),
-            torque_sum: 0.0,
-            torque_steps: 0,
+            torque_ring: [0.0; TORQUE_RING],
+            torque_filled: 0,
+            torque_next: 0,
+            step_us: 500.0,
             torque_mean: 0.0,
             sdo: SdoServer::new(),
             malformed: 0,
@@ -572,11 +581,7 @@ impl Drive {
     }
 
     fn on_sync(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
-        if self.torque_steps > 0 {
-            self.torque_mean = self.torque_sum / f64::from(self.torque_steps);
-            self.torque_sum = 0.0;
-            self.torque_steps = 0;
-        }
+        self.torque_mean = self.torque_window_mean();
         if let Some(last) = self.last_sync {
             let period = now.saturating_sub(last);
             if (100..=100_000).contains(&period) {
@@ -609,6 +614,19 @@ impl Drive {
                 .frame(node),
             );
         }
+    }
+
+    /// The mean of the disc's readings over the last SYNC period.
+    fn torque_window_mean(&self) -> f64 {
+        let steps = (self.sync_period as f64 / self.step_us.max(1.0)).round() as usize;
+        let n = steps.clamp(1, TORQUE_RING).min(self.torque_filled);
+        if n == 0 {
+            return self.sense.torque;
+        }
+        let sum: f64 = (1..=n)
+            .map(|k| self.torque_ring[(self.torque_next + TORQUE_RING - k) % TORQUE_RING])
+            .sum();
+        sum / n as f64
     }
 
     fn torque_per_mille(&self) -> i16 {
@@ -764,13 +782,16 @@ impl Drive {
         out: &mut Vec<CanFrame>,
     ) -> Actuation {
         self.sense = sense;
-        self.torque_sum += sense.torque;
-        self.torque_steps += 1;
-        if self.syncs == 0 || self.torque_steps >= TORQUE_DUMP_STEPS {
-            // No SYNC yet, or none for a long time: the filter dumps by itself.
-            self.torque_mean = self.torque_sum / f64::from(self.torque_steps);
-            self.torque_sum = 0.0;
-            self.torque_steps = 0;
+        self.torque_ring[self.torque_next] = sense.torque;
+        self.torque_next = (self.torque_next + 1) % TORQUE_RING;
+        self.torque_filled = (self.torque_filled + 1).min(TORQUE_RING);
+        self.step_us = dt * 1e6;
+        if self
+            .last_sync
+            .is_none_or(|t| now.saturating_sub(t) > TORQUE_FREE_RUN_US)
+        {
+            // No SYNCs: the filter's output follows the steps.
+            self.torque_mean = self.torque_window_mean();
         }
         if !self.booted {
             return Actuation {
