@@ -1,5 +1,6 @@
 //! The `modarm` binary: starts any one service, the whole system on loopback, or a kinematics tool.
 
+mod bench;
 mod health;
 mod kin_cli;
 mod scenario;
@@ -40,6 +41,8 @@ enum Command {
     Urdf(kin_cli::UrdfArgs),
     /// Scripted end-to-end scenarios: `modarm scenario run tests/scenarios`.
     Scenario(scenario::ScenarioArgs),
+    /// Measure the whole stack and write docs/performance.md's bench section.
+    Bench(bench::BenchArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -65,6 +68,7 @@ fn main() -> anyhow::Result<()> {
         Command::Ik(args) => kin_cli::ik(args),
         Command::Urdf(args) => kin_cli::urdf(args),
         Command::Scenario(args) => scenario::main(args),
+        Command::Bench(args) => bench::run(args),
     }
 }
 

@@ -4,11 +4,11 @@
 //! Each scenario gets a fresh system; the results go to a table on stdout and,
 //! when asked, to JSON and JUnit XML files.
 
-mod client;
+pub mod client;
 pub mod file;
 mod proxy;
 mod run;
-mod stack;
+pub mod stack;
 
 use std::path::PathBuf;
 use std::time::Duration;

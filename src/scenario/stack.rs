@@ -226,6 +226,15 @@ impl Stack {
         self.start_one(i, 60.0).await
     }
 
+    /// Process ids of the tiers that are running, in start order.
+    pub fn pids(&self) -> Vec<(&'static str, u32)> {
+        self.services
+            .iter()
+            .zip(&self.running)
+            .filter_map(|(s, r)| r.as_ref().map(|r| (s.name, r.child.id())))
+            .collect()
+    }
+
     /// Health URLs of the tiers that are running.
     pub fn health_urls(&self) -> Vec<(&'static str, String)> {
         self.services

@@ -1,0 +1,719 @@
+//! `modarm bench [--quick]`: measures the whole stack on this machine, prints a
+//! table and writes it into docs/performance.md between its bench markers.
+//!
+//! Kinematics is timed in this process; the cycles, latencies and resources on
+//! a system the bench starts itself (as `modarm up`, free ports, private bus),
+//! observed from outside: the services' /metrics, a Modbus client, and a
+//! listener on the CAN bus that timestamps the frames.
+
+use std::hint::black_box;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use serde_json::{json, Value};
+
+use crate::scenario::client::{Client, Hello};
+use crate::scenario::file::SystemSpec;
+use crate::scenario::stack::{Stack, TOKEN};
+
+/// Arguments of `modarm bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Short runs (seconds instead of a minute): checks that the bench works.
+    #[arg(long)]
+    quick: bool,
+    /// The file whose bench section is replaced (between `<!-- bench:begin -->`
+    /// and `<!-- bench:end -->`); `-` prints only.
+    #[arg(long, default_value = "docs/performance.md")]
+    write: String,
+    /// Folder for the services' logs.
+    #[arg(long, default_value = "target/bench")]
+    logs: PathBuf,
+}
+
+/// One figure of the table.
+struct Row {
+    area: &'static str,
+    what: String,
+    value: String,
+    target: &'static str,
+}
+
+fn row(
+    rows: &mut Vec<Row>,
+    area: &'static str,
+    what: impl Into<String>,
+    value: String,
+    target: &'static str,
+) {
+    let r = Row {
+        area,
+        what: what.into(),
+        value,
+        target,
+    };
+    eprintln!("bench: {} · {}: {}", r.area, r.what, r.value);
+    rows.push(r);
+}
+
+/// Percentile of sorted values.
+fn pct(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() as f64 - 1.0) * p).round() as usize]
+}
+
+fn sorted(mut v: Vec<f64>) -> Vec<f64> {
+    v.sort_by(f64::total_cmp);
+    v
+}
+
+/// Nanoseconds this thread has run on a CPU (Linux schedstat).
+fn cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(0)
+}
+
+/// Per-call CPU time of `f`, ns: the median of 7 batches of at least `batch_s`.
+fn per_call_ns(batch_s: f64, mut f: impl FnMut(usize)) -> f64 {
+    let mut n = 256;
+    loop {
+        let t = Instant::now();
+        for i in 0..n {
+            f(i);
+        }
+        if t.elapsed().as_secs_f64() > batch_s / 5.0 {
+            break;
+        }
+        n *= 2;
+    }
+    let n = n * 5;
+    let mut cpu: Vec<f64> = (0..7)
+        .map(|_| {
+            let c0 = cpu_ns();
+            for i in 0..n {
+                f(i);
+            }
+            (cpu_ns() - c0) as f64 / n as f64
+        })
+        .collect();
+    cpu.sort_by(f64::total_cmp);
+    cpu[3]
+}
+
+fn kinematics_rows(quick: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
+    use kinematics::{AnalyticSolutions, Assembly, IkOptions, GRAVITY};
+    let batch = if quick { 0.02 } else { 0.25 };
+    let paper = Assembly::builtin("paper-6dof")?;
+    let qs: Vec<Vec<f64>> = (0..64)
+        .map(|k| {
+            (0..6)
+                .map(|i| ((k * 7 + i * 13) as f64 * 0.61).sin() * 2.5)
+                .collect()
+        })
+        .collect();
+    let targets: Vec<_> = qs.iter().map(|q| paper.fk(q)).collect();
+    let opts = IkOptions::default();
+    let fk = per_call_ns(batch, |i| {
+        black_box(paper.fk(black_box(&qs[i & 63])));
+    });
+    row(
+        rows,
+        "kinematics",
+        "FK paper-6dof (pose with quaternion), CPU per call",
+        format!("{fk:.0} ns"),
+        "≤ 100 ns",
+    );
+    let mut sol = AnalyticSolutions::new();
+    let ik = per_call_ns(batch, |i| {
+        paper.ik_analytic_into(black_box(&targets[i & 63]), &[0.0; 6], &opts, &mut sol);
+        black_box(sol.solutions().len());
+    });
+    row(
+        rows,
+        "kinematics",
+        "analytic IK paper-6dof, all solutions, CPU per call",
+        format!("{:.2} µs", ik / 1000.0),
+        "≤ 1 µs (IK-Geo 1.69 µs)",
+    );
+    let payload = paper.payload();
+    let (dq, ddq) = (
+        [0.3, -0.2, 0.5, 0.1, -0.4, 0.2],
+        [1.0, -0.5, 0.2, 0.8, -0.3, 0.6],
+    );
+    let mut tau = [0.0; 6];
+    let rnea = per_call_ns(batch, |i| {
+        paper.rnea_into(
+            black_box(&qs[i & 63]),
+            &dq,
+            &ddq,
+            &payload,
+            GRAVITY,
+            &mut tau,
+        );
+        black_box(tau);
+    });
+    row(
+        rows,
+        "kinematics",
+        "RNEA paper-6dof, CPU per call",
+        format!("{:.2} µs", rnea / 1000.0),
+        "≤ 1 µs",
+    );
+    for name in ["paper-6dof", "ref-7dof"] {
+        let arm = Assembly::builtin(name)?;
+        let count = if quick { 200 } else { 5000 };
+        let seed: Vec<f64> = arm
+            .joints()
+            .iter()
+            .map(|j| (j.lower + j.upper) / 2.0)
+            .collect();
+        let mut x: u64 = 2026;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut times = Vec::with_capacity(count);
+        let mut ok = 0;
+        for _ in 0..count {
+            let q: Vec<f64> = arm
+                .joints()
+                .iter()
+                .map(|j| j.lower + (j.upper - j.lower) * next())
+                .collect();
+            let target = arm.fk(&q);
+            let t = Instant::now();
+            let res = arm.ik_numeric(&target, &seed, &opts);
+            times.push(t.elapsed().as_secs_f64() * 1e6);
+            if let Some(s) = res.solutions.first() {
+                let got = arm.fk(&s.q);
+                let pe = (got.translation.vector - target.translation.vector).norm();
+                if pe <= 1e-6
+                    && got.rotation.angle_to(&target.rotation) <= 1e-6
+                    && arm.within_limits(&s.q, 0.0)
+                {
+                    ok += 1;
+                }
+            }
+        }
+        let t = sorted(times);
+        row(
+            rows,
+            "kinematics",
+            format!("numerical IK {name}, {count} random reachable poses"),
+            format!(
+                "success {:.2} %, median {:.1} µs, p99 {:.0} µs (wall)",
+                100.0 * ok as f64 / count as f64,
+                pct(&t, 0.5),
+                pct(&t, 0.99)
+            ),
+            "≥ 99.5 % (TRAC-IK), ≤ 0.3 ms",
+        );
+    }
+    Ok(())
+}
+
+/// One value from a Prometheus text exposition.
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
+        let (k, v) = l.split_once(' ')?;
+        (k == name).then(|| v.trim().parse().ok()).flatten()
+    })
+}
+
+fn get_text(url: &str) -> anyhow::Result<String> {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_global(Some(Duration::from_secs(5)))
+        .build()
+        .into();
+    Ok(agent
+        .get(url)
+        .call()
+        .with_context(|| format!("GET {url}"))?
+        .body_mut()
+        .read_to_string()?)
+}
+
+/// CPU seconds and peak RSS (MiB) of a process.
+fn proc_usage(pid: u32) -> Option<(f64, f64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let hwm_kb: f64 = status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some((ticks / 100.0, hwm_kb / 1024.0))
+}
+
+/// Frames seen on the bus with the time they arrived.
+type Seen = Arc<Mutex<Vec<(Instant, proto::canopen::CanFrame)>>>;
+
+fn listen(bus: &str) -> anyhow::Result<(Seen, tokio::task::JoinHandle<()>)> {
+    let spec: canbus::BusSpec = bus.parse()?;
+    let b = canbus::Bus::open(&spec).context("cannot open the bench's bus listener")?;
+    let seen: Seen = Arc::default();
+    let s = seen.clone();
+    let task = tokio::spawn(async move {
+        while let Ok(f) = b.recv().await {
+            let id = f.can_id & 0x7FF;
+            // RPDO1 and TPDO1 of every node: what the latencies are read from.
+            if (0x181..=0x188).contains(&id) || (0x201..=0x208).contains(&id) {
+                s.lock().expect("not poisoned").push((Instant::now(), f));
+            }
+        }
+    });
+    Ok((seen, task))
+}
+
+async fn request(c: &Client, op: &str, args: Value) -> anyhow::Result<Value> {
+    let id = c.next_id();
+    c.send_request(id, op, &args).await?;
+    let r = c.response(id, Duration::from_secs(30)).await?;
+    if r["ok"] != json!(true) {
+        bail!("{op} failed: {}", r["error"]);
+    }
+    Ok(r)
+}
+
+async fn wait_state(c: &Client, state: &str, within: Duration) -> anyhow::Result<()> {
+    c.until(within, |s| {
+        s.telemetry
+            .as_ref()
+            .filter(|t| t["state"] == state)
+            .map(|_| ())
+    })
+    .await
+    .with_context(|| format!("the arm did not reach {state} within {within:?}"))
+}
+
+async fn system_rows(
+    quick: bool,
+    logs: &std::path::Path,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
+    let run_s = if quick { 3.0 } else { 60.0 };
+    let reps = if quick { 3 } else { 20 };
+    std::fs::create_dir_all(logs)?;
+    // Run against the design's 3-cycle watchdog unless the caller says otherwise.
+    let mut spec = SystemSpec::default();
+    spec.env.insert(
+        "MODARM_WATCHDOG_CYCLES".into(),
+        std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "3".into()),
+    );
+    let stack = Stack::start(&spec, &logs.join("bench-2ms.log"), 900).await?;
+    let a = stack.addrs.clone();
+    let (seen, listener) = listen(&a.can)?;
+    let c = match Client::connect(&a.master, TOKEN, "operator", None).await? {
+        Hello::Welcome(c) => c,
+        Hello::Refused(e) => bail!("master-pc refused the bench: {e}"),
+    };
+    c.until(Duration::from_secs(20), |s| {
+        s.telemetry
+            .as_ref()
+            .filter(|t| t["state"] == "disabled")
+            .map(|_| ())
+    })
+    .await
+    .context("the system did not come up disabled")?;
+
+    // At rest.
+    let usage0: Vec<_> = stack
+        .pids()
+        .into_iter()
+        .map(|(n, p)| (n, p, proc_usage(p)))
+        .collect();
+    let rest = if quick { 2.0 } else { 10.0 };
+    tokio::time::sleep(Duration::from_secs_f64(rest)).await;
+    let usage1: Vec<_> = stack
+        .pids()
+        .into_iter()
+        .map(|(_, p)| proc_usage(p))
+        .collect();
+    let cpu = |a: &Option<(f64, f64)>, b: &Option<(f64, f64)>, secs: f64| match (a, b) {
+        (Some(a), Some(b)) => format!("{:.1} %", 100.0 * (b.0 - a.0) / secs),
+        _ => "n/a".into(),
+    };
+    let at_rest: Vec<String> = usage0
+        .iter()
+        .zip(&usage1)
+        .map(|((n, _, u0), u1)| format!("{n} {}", cpu(u0, u1, rest)))
+        .collect();
+    row(
+        rows,
+        "resources",
+        "CPU of a core at rest (disabled)",
+        at_rest.join(", "),
+        "—",
+    );
+
+    // Enabled and moving back and forth for the run.
+    request(&c, "enable", json!({})).await?;
+    wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+    let m0 = get_text(&format!("{}/metrics", a.motion_http))?;
+    let p0 = get_text(&format!("{}/metrics", a.master_http))?;
+    let usage0: Vec<_> = stack
+        .pids()
+        .into_iter()
+        .map(|(_, p)| proc_usage(p))
+        .collect();
+    let t0 = Instant::now();
+    let poses = [
+        json!([0.6, -1.0, 1.1, 0.3, 0.6, 0.2]),
+        json!([-0.6, -1.3, 1.2, -0.3, 0.9, -0.2]),
+    ];
+    let mut k = 0;
+    while t0.elapsed().as_secs_f64() < run_s {
+        request(&c, "move_j", json!({"target": poses[k % 2], "speed": 0.8})).await?;
+        k += 1;
+        let _ = wait_state(&c, "moving", Duration::from_secs(2)).await;
+        c.until(Duration::from_secs(30), |s| {
+            s.telemetry
+                .as_ref()
+                .filter(|t| t["state"] != "moving")
+                .map(|_| ())
+        })
+        .await;
+        if c.with(|s| s.telemetry.as_ref().map(|t| t["state"] != "enabled"))
+            .unwrap_or(true)
+        {
+            let t = c.with(|s| s.telemetry.clone()).unwrap_or_default();
+            bail!(
+                "the arm stopped during the run: {} {}",
+                t["state"],
+                t["faults"]
+            );
+        }
+    }
+    let moved = t0.elapsed().as_secs_f64();
+    let usage1: Vec<_> = stack
+        .pids()
+        .into_iter()
+        .map(|(_, p)| proc_usage(p))
+        .collect();
+    let m1 = get_text(&format!("{}/metrics", a.motion_http))?;
+    let p1 = get_text(&format!("{}/metrics", a.master_http))?;
+    let moving: Vec<String> = stack
+        .pids()
+        .iter()
+        .zip(usage0.iter().zip(&usage1))
+        .map(|((n, _), (u0, u1))| {
+            format!(
+                "{n} {} (peak RSS {})",
+                cpu(u0, u1, moved),
+                u1.map_or("n/a".into(), |u| format!("{:.0} MiB", u.1))
+            )
+        })
+        .collect();
+    row(
+        rows,
+        "resources",
+        "CPU of a core while moving, peak memory",
+        moving.join(", "),
+        "—",
+    );
+
+    let d = |a: &str, b: &str, name: &str| {
+        metric(b, name).unwrap_or(f64::NAN) - metric(a, name).unwrap_or(f64::NAN)
+    };
+    let us = |t: &str, name: &str| metric(t, name).unwrap_or(f64::NAN) * 1e6;
+    let cycles = d(&m0, &m1, "modarm_motion_ctrl_cycles_total");
+    row(
+        rows,
+        "bus cycle 2 ms",
+        "period jitter p50 / p99 / p99.9 since start",
+        format!(
+            "{:.0} / {:.0} / {:.0} µs",
+            us(&m1, "modarm_motion_ctrl_period_jitter_p50_seconds"),
+            us(&m1, "modarm_motion_ctrl_period_jitter_p99_seconds"),
+            us(&m1, "modarm_motion_ctrl_period_jitter_p999_seconds")
+        ),
+        "p99 ≤ 200 µs",
+    );
+    row(
+        rows,
+        "bus cycle 2 ms",
+        format!("missed deadlines while moving ({moved:.0} s, {cycles:.0} cycles)"),
+        format!(
+            "{:.0}",
+            d(&m0, &m1, "modarm_motion_ctrl_deadline_misses_total")
+        ),
+        "0",
+    );
+    row(
+        rows,
+        "bus cycle 2 ms",
+        "bus load (bit-exact frame model)",
+        format!(
+            "{:.1} %",
+            100.0 * metric(&m1, "modarm_motion_ctrl_bus_load_ratio").unwrap_or(f64::NAN)
+        ),
+        "≤ 70 %",
+    );
+    row(
+        rows,
+        "master cycle 2 ms",
+        format!(
+            "missed deadlines while moving ({:.0} cycles)",
+            d(&p0, &p1, "modarm_master_cycles_total")
+        ),
+        format!("{:.0}", d(&p0, &p1, "modarm_master_deadline_misses_total")),
+        "0",
+    );
+
+    // Modbus round trips from an independent client (tokio-modbus), reading
+    // the mirrored feedback block as FC23's read half does.
+    {
+        use tokio_modbus::client::Reader;
+        use tokio_modbus::prelude::*;
+        let mut ctx = tcp::connect_slave(a.modbus.parse()?, Slave(1)).await?;
+        let n = if quick { 200 } else { 5000 };
+        let mut rtt = Vec::with_capacity(n);
+        for _ in 0..n {
+            let t = Instant::now();
+            ctx.read_holding_registers(1000, 74).await??;
+            rtt.push(t.elapsed().as_secs_f64() * 1e6);
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        let r = sorted(rtt);
+        row(
+            rows,
+            "Modbus",
+            format!("read of the feedback block (FC03, 74 registers), {n} round trips"),
+            format!("p50 {:.0} µs, p99 {:.0} µs", pct(&r, 0.5), pct(&r, 0.99)),
+            "≤ 1 ms (fits the 2 ms cycle)",
+        );
+    }
+
+    // Request → first RPDO1 that carries it.
+    let mut lat = Vec::new();
+    for i in 0..reps {
+        let base = c.with(|s| s.telemetry.clone()).unwrap_or_default();
+        let q: Vec<f64> = base["joints"]
+            .as_array()
+            .map(|j| j.iter().map(|x| x["q"].as_f64().unwrap_or(0.0)).collect())
+            .unwrap_or_default();
+        let mut target = q.clone();
+        target[0] += if i % 2 == 0 { 0.05 } else { -0.05 };
+        let before = last_rpdo_target(&seen, 1);
+        let t = Instant::now();
+        request(&c, "move_j", json!({"target": target, "speed": 0.5})).await?;
+        let _ = wait_state(&c, "moving", Duration::from_secs(2)).await;
+        let changed = first_after(&seen, t, Duration::from_secs(2), |f| {
+            f.can_id & 0x7FF == 0x201
+                && proto::canopen::Rpdo1::decode(f).is_ok_and(|r| Some(r.target_position) != before)
+        });
+        if let Some(at) = changed {
+            lat.push(at.duration_since(t).as_secs_f64() * 1e3);
+        }
+        wait_state(&c, "enabled", Duration::from_secs(10)).await?;
+    }
+    let l = sorted(lat);
+    row(
+        rows,
+        "latency",
+        format!("move_j sent → first RPDO1 whose target moved a count, incl. the jerk-limited start ({} of {reps})", l.len()),
+        format!("median {:.1} ms, max {:.1} ms", pct(&l, 0.5), l.last().copied().unwrap_or(f64::NAN)),
+        "≤ 2 cycles + profile start",
+    );
+
+    // A request → the first RPDO1 that carries it, without a motion profile in
+    // between: disable, then `enable` changes the controlword at once.
+    let mut lat = Vec::new();
+    for _ in 0..reps {
+        request(&c, "disable", json!({})).await?;
+        wait_state(&c, "disabled", Duration::from_secs(10)).await?;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let before = last_rpdo(&seen, 1).map(|r| r.controlword);
+        let t = Instant::now();
+        request(&c, "enable", json!({})).await?;
+        let changed = first_after(&seen, t, Duration::from_secs(2), |f| {
+            f.can_id & 0x7FF == 0x201
+                && proto::canopen::Rpdo1::decode(f).is_ok_and(|r| Some(r.controlword) != before)
+        });
+        if let Some(at) = changed {
+            lat.push(at.duration_since(t).as_secs_f64() * 1e3);
+        }
+        wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+    }
+    let l = sorted(lat);
+    row(
+        rows,
+        "latency",
+        format!(
+            "enable sent → first RPDO1 with the new controlword ({} of {reps})",
+            l.len()
+        ),
+        format!(
+            "median {:.1} ms, max {:.1} ms",
+            pct(&l, 0.5),
+            l.last().copied().unwrap_or(f64::NAN)
+        ),
+        "≤ 2 cycles (4 ms)",
+    );
+
+    // estop → every drive in quick stop active (statusword xxxx xxxx x00x 0111).
+    let dof = c.welcome["assembly"]["joints"]
+        .as_array()
+        .map_or(6, Vec::len)
+        .max(1);
+    let mut lat = Vec::new();
+    for _ in 0..reps {
+        let t = Instant::now();
+        request(&c, "estop", json!({})).await?;
+        let mut last = None;
+        for node in 1..=dof as u32 {
+            let at = first_after(&seen, t, Duration::from_secs(2), |f| {
+                f.can_id & 0x7FF == 0x180 + node
+                    && proto::canopen::Tpdo1::decode(f).is_ok_and(|p| p.statusword & 0x6F == 0x07)
+            });
+            last = match (last, at) {
+                (_, None) => None,
+                (None, Some(a)) => Some(a),
+                (Some(l), Some(a)) => Some(if a > l { a } else { l }),
+            };
+            if at.is_none() {
+                break;
+            }
+        }
+        if let Some(at) = last {
+            lat.push(at.duration_since(t).as_secs_f64() * 1e3);
+        }
+        request(&c, "estop_release", json!({})).await?;
+        request(&c, "reset", json!({})).await?;
+        wait_state(&c, "disabled", Duration::from_secs(10)).await?;
+        request(&c, "enable", json!({})).await?;
+        wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+    }
+    let l = sorted(lat);
+    row(
+        rows,
+        "latency",
+        format!(
+            "estop sent → every drive reports quick stop active ({} of {reps})",
+            l.len()
+        ),
+        format!(
+            "median {:.1} ms, max {:.1} ms",
+            pct(&l, 0.5),
+            l.last().copied().unwrap_or(f64::NAN)
+        ),
+        "≤ 3 cycles (6 ms)",
+    );
+    listener.abort();
+    drop(c);
+    tokio::task::block_in_place(|| drop(stack));
+    Ok(())
+}
+
+fn last_rpdo(seen: &Seen, node: u32) -> Option<proto::canopen::Rpdo1> {
+    seen.lock()
+        .expect("not poisoned")
+        .iter()
+        .rev()
+        .find(|(_, f)| f.can_id & 0x7FF == 0x200 + node)
+        .and_then(|(_, f)| proto::canopen::Rpdo1::decode(f).ok())
+}
+
+fn last_rpdo_target(seen: &Seen, node: u32) -> Option<i32> {
+    last_rpdo(seen, node).map(|r| r.target_position)
+}
+
+/// The arrival time of the first frame after `t` that `pred` accepts, waiting up to `within`.
+fn first_after(
+    seen: &Seen,
+    t: Instant,
+    within: Duration,
+    pred: impl Fn(&proto::canopen::CanFrame) -> bool,
+) -> Option<Instant> {
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(at) = seen
+            .lock()
+            .expect("not poisoned")
+            .iter()
+            .find(|(at, f)| *at >= t && pred(f))
+            .map(|(at, _)| *at)
+        {
+            return Some(at);
+        }
+        if Instant::now() > deadline {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn table(rows: &[Row]) -> String {
+    let mut s = String::from("| area | figure | measured | target |\n| --- | --- | --- | --- |\n");
+    for r in rows {
+        s += &format!("| {} | {} | {} | {} |\n", r.area, r.what, r.value, r.target);
+    }
+    s
+}
+
+/// Runs the bench.
+pub fn run(a: BenchArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let mut rows = Vec::new();
+    kinematics_rows(a.quick, &mut rows)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let system = runtime.block_on(system_rows(a.quick, &a.logs, &mut rows));
+    if let Err(e) = &system {
+        eprintln!("bench: the system part stopped early: {e:#}");
+    }
+    let commit = std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default();
+    let date = std::process::Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default();
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let mode = if a.quick {
+        "quick (short runs)"
+    } else {
+        "full"
+    };
+    let section = format!(
+        "Measured by `modarm bench{}` ({mode}) on {date}, commit {commit}, {cores} cores, load average {} at the end, in {:.0} s. Debug builds measure the debug code: run it from `cargo run --release -- bench`.\n\n{}",
+        if a.quick { " --quick" } else { "" },
+        load.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
+        started.elapsed().as_secs_f64(),
+        table(&rows)
+    );
+    print!("{section}");
+    if a.write != "-" {
+        let text = std::fs::read_to_string(&a.write)
+            .with_context(|| format!("cannot read {}", a.write))?;
+        let (begin, end) = ("<!-- bench:begin -->", "<!-- bench:end -->");
+        let (Some(i), Some(j)) = (text.find(begin), text.find(end)) else {
+            bail!("{} has no {begin} … {end} section to replace", a.write);
+        };
+        let new = format!("{}{begin}\n{section}{}", &text[..i], &text[j..]);
+        std::fs::write(&a.write, new).with_context(|| format!("cannot write {}", a.write))?;
+        eprintln!("bench: wrote {}", a.write);
+    }
+    system
+}

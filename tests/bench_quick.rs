@@ -1,0 +1,42 @@
+//! `modarm bench --quick` runs end to end and reports every figure it promises.
+//! It checks that the bench works, not how fast anything is.
+
+use std::process::Command;
+
+#[test]
+fn the_quick_bench_measures_every_figure() {
+    let out = Command::new(env!("CARGO_BIN_EXE_modarm"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["bench", "--quick", "--write", "-"])
+        .args([
+            "--logs",
+            &format!("{}/bench-logs", env!("CARGO_TARGET_TMPDIR")),
+        ])
+        .output()
+        .expect("modarm runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "bench failed:\n{stdout}\n{stderr}");
+    for figure in [
+        "FK paper-6dof",
+        "analytic IK paper-6dof",
+        "RNEA paper-6dof",
+        "numerical IK paper-6dof",
+        "numerical IK ref-7dof",
+        "CPU of a core at rest",
+        "CPU of a core while moving",
+        "period jitter p50 / p99 / p99.9",
+        "bus load",
+        "master cycle 2 ms",
+        "read of the feedback block",
+        "enable sent → first RPDO1",
+        "estop sent → every drive reports quick stop active (3 of 3)",
+    ] {
+        let line = stdout
+            .lines()
+            .find(|l| l.contains(figure))
+            .unwrap_or_else(|| panic!("no {figure:?} row:\n{stdout}"));
+        assert!(!line.contains("NaN"), "{figure} has no value: {line}");
+    }
+    println!("{stdout}");
+}
