@@ -129,7 +129,17 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
         eprintln!("scenario: {} ({})", s.name, s.path);
         let t0 = std::time::Instant::now();
         let (result, figures) = runtime.block_on(async {
-            let mut stack = match stack::Stack::start(&s.system, &log, n as u16 + 1).await {
+            // A port taken by someone else between choosing and binding it is
+            // the one start-up failure worth a second try.
+            let mut started = stack::Stack::start(&s.system, &log, n as u16 + 1).await;
+            if started
+                .as_ref()
+                .is_err_and(|e| format!("{e:#}").contains("exited during start-up"))
+            {
+                eprintln!("scenario: a service did not start; trying once more on new ports");
+                started = stack::Stack::start(&s.system, &log, n as u16 + 1).await;
+            }
+            let mut stack = match started {
                 Ok(st) => st,
                 Err(e) => return (Err(e.context("the system did not start")), Vec::new()),
             };

@@ -263,6 +263,9 @@ impl<'a> Runner<'a> {
                 still_deg,
             } => {
                 let c = self.client(client)?;
+                // A link opened just now may not have had its first telemetry yet.
+                c.until(Duration::from_secs(2), |s| s.telemetry.as_ref().map(|_| ()))
+                    .await;
                 let first = joints_deg(&latest(c)?);
                 let end = Instant::now() + Duration::from_secs_f64(*duration_s);
                 while Instant::now() < end {
