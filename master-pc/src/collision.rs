@@ -21,6 +21,8 @@ pub const MIN_THRESHOLD_NM: f64 = 2.0;
 pub const FILTER_S: f64 = 0.025;
 /// Updates in a row over the threshold that make a collision.
 pub const CONFIRM_UPDATES: u8 = 2;
+/// Updates after a disturbed sample before a crossing counts (8 ms).
+const SETTLE_UPDATES: u8 = 4;
 /// Samples in a row at most left out as displaced in time: on a third the
 /// observer restarts from it, so nothing is hidden for long.
 const MAX_SKIPPED: u8 = 2;
@@ -173,6 +175,9 @@ pub struct CollisionDetector {
     tau_seen: [f64; MAX_JOINTS],
     /// Updates in a row each joint's estimate has been over its threshold.
     over: [u8; MAX_JOINTS],
+    /// Updates left before a crossing counts again after the feedback's
+    /// timing was disturbed (a sample left out or a restart).
+    settle: u8,
 }
 
 impl CollisionDetector {
@@ -197,6 +202,7 @@ impl CollisionDetector {
             q_seen: [f64::NAN; MAX_JOINTS],
             tau_seen: [f64::NAN; MAX_JOINTS],
             over: [0; MAX_JOINTS],
+            settle: 0,
         }
     }
 
@@ -258,6 +264,7 @@ impl CollisionDetector {
             // every torque); the next block brings the sample.
             self.skipped += 1;
             self.pending_dt = dt;
+            self.settle = SETTLE_UPDATES;
             return None;
         }
         if self.samples >= 2 && self.displaced(&q[..n], dt) {
@@ -266,6 +273,7 @@ impl CollisionDetector {
                 // Not taken in: the next sample covers this interval too.
                 self.skipped += 1;
                 self.pending_dt = dt;
+                self.settle = SETTLE_UPDATES;
                 return None;
             }
             // The feedback has lost its time base (a stall of a service
@@ -273,6 +281,7 @@ impl CollisionDetector {
             // goes on is seen again within a few time constants.
             self.restarts += 1;
             self.reset();
+            self.settle = SETTLE_UPDATES;
             self.q_prev[..n].copy_from_slice(&q[..n]);
             self.q_mid_prev[..n].copy_from_slice(&q[..n]);
             self.v_prev = [0.0; MAX_JOINTS];
@@ -324,6 +333,8 @@ impl CollisionDetector {
         }
         let k = 1.0 / FILTER_S;
         let mut hit = None;
+        let settling = self.settle > 0;
+        self.settle = self.settle.saturating_sub(1);
         for j in 0..n {
             let mdot_dq = (p[j] - p_before[j]) / dt;
             let beta = bias[j] - mdot_dq;
@@ -343,6 +354,11 @@ impl CollisionDetector {
             let same_way = before * self.tau_ext[j] > 0.0;
             self.over[j] = if !over {
                 0
+            } else if settling {
+                // Just after a disturbed sample the estimate carries its
+                // error for a few updates: a crossing waits until it has
+                // settled (a push goes on, so it is seen then).
+                self.over[j].min(CONFIRM_UPDATES - 1)
             } else if same_way {
                 self.over[j].saturating_add(1)
             } else {

@@ -975,8 +975,10 @@ async fn a_collision_is_a_protective_stop_that_needs_reset() {
         // The fake answers each transaction with the torques of the one
         // before: the push is seen in the transaction after it is set, the
         // estimate crosses within a few filter steps, and the quick stop is
-        // in the next transaction written.
-        assert!(first_qs <= 8, "quick stop after {first_qs} transactions");
+        // in the next transaction written; a block repeated by a stalled
+        // cycle holds the crossing back for up to 4 more (the observer's
+        // settling after a disturbed sample).
+        assert!(first_qs <= 12, "quick stop after {first_qs} transactions");
     }
     let t = c.state("protective_stop").await;
     assert!(t["joints"][1]["tau_ext"].as_f64().unwrap() > 15.0, "{t}");
