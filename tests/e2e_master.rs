@@ -1,0 +1,399 @@
+//! master-pc against the real `modarm up`: the collision stop in free motion, against a push and against an obstacle.
+//!
+//! Every figure these tests measure is printed (`cargo test --test
+//! e2e_master -- --nocapture` shows them) and the ones the design sets a
+//! bound for are asserted.
+
+mod support;
+
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+use support::{joints, Link, System};
+
+/// The collision thresholds master-pc uses by default: 15 N·m on the
+/// largest module, the others by the square root of their rated torque's
+/// share (see master-pc's collision module), read off the welcome's assembly.
+fn default_thresholds(welcome: &Value) -> Vec<f64> {
+    let rated: Vec<f64> = welcome["assembly"]["joints"]
+        .as_array()
+        .expect("assembly joints")
+        .iter()
+        .map(|j| j["rated_torque"].as_f64().expect("rated_torque"))
+        .collect();
+    let top = rated.iter().cloned().fold(0.0, f64::max);
+    rated
+        .iter()
+        .map(|r| (15.0 * (r / top).sqrt()).max(2.0))
+        .collect()
+}
+
+/// Master cycles from a crossing to the protective stop at most: the
+/// second update over the threshold stops (one cycle), but within 4 updates
+/// of a feedback block that was sampled off its cycle (a stalled service on
+/// a loaded machine) a crossing waits for the estimate to settle.
+const MAX_STOP_CYCLES: u64 = 2 + 4;
+
+fn tau_ext(t: &Value) -> Vec<f64> {
+    t["joints"]
+        .as_array()
+        .expect("joints")
+        .iter()
+        .map(|j| j["tau_ext"].as_f64().expect("tau_ext"))
+        .collect()
+}
+
+fn master_cycle(t: &Value) -> u64 {
+    t["bus"]["master_cycles"].as_u64().unwrap_or(0)
+}
+
+fn http_get_json(url: &str) -> Value {
+    let body = ureq::get(url)
+        .call()
+        .unwrap_or_else(|e| panic!("GET {url}: {e}"))
+        .body_mut()
+        .read_to_string()
+        .expect("a text body");
+    serde_json::from_str(&body).unwrap_or_else(|e| panic!("GET {url}: {e}: {body}"))
+}
+
+fn http_post_json(url: &str, body: &Value) -> Value {
+    let text = ureq::post(url)
+        .header("Content-Type", "application/json")
+        .send(body.to_string())
+        .unwrap_or_else(|e| panic!("POST {url} {body}: {e}"))
+        .body_mut()
+        .read_to_string()
+        .expect("a text body");
+    serde_json::from_str(&text).unwrap_or(Value::Null)
+}
+
+/// An operator link, subscribed at `rate_hz`, with the drives enabled.
+fn enabled_operator(sys: &System, rate_hz: f64) -> (Link, Value) {
+    let (mut link, welcome) = Link::operator(&sys.addr("master"));
+    let r = link.request(1, "subscribe", json!({ "rate_hz": rate_hz }));
+    assert_eq!(r["ok"], true, "{r}");
+    let r = link.request(2, "enable", json!({}));
+    assert_eq!(r["ok"], true, "{r}");
+    link.wait_telemetry(Duration::from_secs(20), |t| t["state"] == "enabled");
+    (link, welcome)
+}
+
+/// Runs `move_j` to `target` and collects every telemetry message until the
+/// motion ends (state back to `enabled`) or stops (any other state).
+fn move_and_record(link: &mut Link, id: u64, target: &[f64], speed: f64) -> (Vec<Value>, String) {
+    let r = link.request(id, "move_j", json!({ "target": target, "speed": speed }));
+    assert_eq!(r["ok"], true, "move_j {target:?}: {r}");
+    let mut seen = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut moving = false;
+    loop {
+        let m = link.next().expect("connection open");
+        match m["type"].as_str() {
+            Some("telemetry") => {
+                let state = m["state"].as_str().unwrap_or("").to_string();
+                seen.push(m);
+                if state == "moving" {
+                    moving = true;
+                } else if moving || state != "enabled" {
+                    return (seen, state);
+                }
+            }
+            Some("event") => link.events.push(m),
+            _ => {}
+        }
+        assert!(
+            Instant::now() < deadline,
+            "move_j {target:?} did not end within 60 s"
+        );
+    }
+}
+
+#[test]
+fn free_moves_through_several_poses_never_trip_the_collision_stop() {
+    let sys = System::start(20);
+    let (mut link, welcome) = enabled_operator(&sys, 500.0);
+    let limits = default_thresholds(&welcome);
+    let poses = [
+        [0.5, -0.8, 1.2, 0.3, 0.6, -0.4],
+        [-0.6, -0.3, 0.6, -0.5, -0.8, 0.7],
+        [0.9, 0.4, -0.7, 0.8, 0.4, -0.9],
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    ];
+    let mut all: Vec<Vec<f64>> = vec![Vec::new(); limits.len()];
+    for (k, pose) in poses.iter().enumerate() {
+        let (seen, end) = move_and_record(&mut link, 10 + k as u64, pose, 1.0);
+        assert_eq!(
+            end,
+            "enabled",
+            "a free move_j to {pose:?} ended in {end}; events: {:?}; {}",
+            link.events,
+            System::log_problems(20, 10)
+        );
+        for t in seen.iter().filter(|t| t["state"] == "moving") {
+            for (a, v) in all.iter_mut().zip(tau_ext(t)) {
+                a.push(v.abs());
+            }
+        }
+        let at = joints(seen.last().expect("telemetry"));
+        for (a, b) in at.iter().zip(pose) {
+            assert!((a - b).abs() < 0.01, "reached {at:?}, not {pose:?}");
+        }
+    }
+    let samples = all[0].len();
+    let round = |v: f64| (v * 100.0).round() / 100.0;
+    let stat = |q: f64| -> Vec<f64> {
+        all.iter()
+            .map(|a| {
+                let mut s = a.clone();
+                s.sort_by(f64::total_cmp);
+                round(s[((s.len() - 1) as f64 * q) as usize])
+            })
+            .collect()
+    };
+    let (max, p99, p50) = (stat(1.0), stat(0.99), stat(0.5));
+    println!(
+        "figure: |tau_ext| per joint over {samples} telemetry samples of free move_j, N·m: max {max:?}, p99 {p99:?}, median {p50:?} (thresholds {:?})",
+        limits.iter().map(|v| round(*v)).collect::<Vec<_>>()
+    );
+    assert!(samples > 100, "only {samples} samples while moving");
+    // The stop itself is what matters (asserted below); the estimate's
+    // bulk must sit well under the thresholds too, or a slightly busier
+    // machine would trip it.
+    for (j, (p, l)) in p99.iter().zip(&limits).enumerate() {
+        assert!(
+            *p < 0.75 * l,
+            "joint {}: the estimate's p99 in free motion is {p:.2} N·m, over 3/4 of its threshold {l:.2}",
+            j + 1
+        );
+    }
+    assert!(
+        !link.events.iter().any(|e| e["kind"] == "protective_stop"),
+        "{:?}",
+        link.events
+    );
+    drop(link);
+    sys.stop();
+}
+
+/// Waits for the protective stop; returns the telemetry seen before it and the first one in it.
+fn until_protective_stop(link: &mut Link, timeout: Duration) -> (Vec<Value>, Value) {
+    let mut seen = Vec::new();
+    let deadline = Instant::now() + timeout;
+    loop {
+        let m = link.next().expect("connection open");
+        if m["type"] == "telemetry" {
+            if m["state"] == "protective_stop" {
+                return (seen, m);
+            }
+            seen.push(m);
+        } else if m["type"] == "event" {
+            link.events.push(m);
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no protective stop within {timeout:?}; last telemetry {}",
+            seen.last().cloned().unwrap_or_default()
+        );
+    }
+}
+
+/// Master cycles from the crossing that led to the stop (the first
+/// telemetry of the last unbroken run over a threshold) to the first
+/// telemetry in protective stop, and the joint.
+fn stop_latency_cycles(before: &[Value], stopped: &Value, limits: &[f64]) -> (u64, usize) {
+    let over = |t: &Value| {
+        tau_ext(t)
+            .iter()
+            .zip(limits)
+            .position(|(v, l)| v.abs() > *l)
+    };
+    let mut first = stopped;
+    let mut joint = over(stopped).unwrap_or(usize::MAX);
+    for t in before.iter().rev() {
+        match over(t) {
+            Some(j) => {
+                first = t;
+                joint = j;
+            }
+            None => break,
+        }
+    }
+    (master_cycle(stopped) - master_cycle(first), joint)
+}
+
+/// After a protective stop: the drives quick stop and brake, nothing moves,
+/// motion is refused until a reset, and after reset and enable it works again.
+/// `clear` takes away what caused the stop; a push is waited out.
+fn stopped_braked_and_needs_reset(
+    sys: &System,
+    link: &mut Link,
+    next_id: u64,
+    clear: impl FnOnce(),
+) {
+    let sim = sys.addr("drive_sim");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let state = loop {
+        let s = http_get_json(&format!("{sim}/api/state"));
+        let all_braked = s["joints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|j| j["brake_engaged"] == true);
+        if all_braked {
+            break s;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the brakes did not close within 5 s of the protective stop: {s}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    for j in state["joints"].as_array().unwrap() {
+        assert!(
+            j["dq"].as_f64().unwrap().abs() < 1e-3,
+            "still moving: {state}"
+        );
+        assert_ne!(j["drive_state"], "operation_enabled", "{state}");
+    }
+    let here = joints(&link.wait_telemetry(Duration::from_secs(5), |_| true));
+    let r = link.request(next_id, "move_j", json!({ "target": here, "speed": 0.2 }));
+    assert_eq!(r["ok"], false, "{r}");
+    assert_eq!(r["error"]["code"], "fault", "{r}");
+    clear();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !http_get_json(&format!("{sim}/api/state"))["forces"]
+        .as_array()
+        .is_none_or(|f| f.is_empty())
+    {
+        assert!(Instant::now() < deadline, "the push did not end");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let r = link.request(next_id + 1, "reset", json!({}));
+    assert_eq!(r["ok"], true, "{r}");
+    link.wait_telemetry(Duration::from_secs(10), |t| t["state"] == "disabled");
+    let r = link.request(next_id + 2, "enable", json!({}));
+    assert_eq!(r["ok"], true, "{r}");
+    link.wait_telemetry(Duration::from_secs(20), |t| t["state"] == "enabled");
+}
+
+#[test]
+fn a_push_on_the_flange_during_a_move_is_a_protective_stop_that_needs_reset() {
+    let sys = System::start(21);
+    let sim = sys.addr("drive_sim");
+    let (mut link, welcome) = enabled_operator(&sys, 500.0);
+    let limits = default_thresholds(&welcome);
+    let r = link.request(
+        10,
+        "move_j",
+        json!({"target":[0.6,-0.4,0.9,0.2,0.5,0.0],"speed":0.3}),
+    );
+    assert_eq!(r["ok"], true, "{r}");
+    link.wait_telemetry(Duration::from_secs(5), |t| t["state"] == "moving");
+    std::thread::sleep(Duration::from_millis(300));
+    // A person leans on the flange: 120 N downwards for 2 s.
+    let t0 = http_get_json(&format!("{sim}/api/state"))["time"]
+        .as_f64()
+        .unwrap();
+    http_post_json(
+        &format!("{sim}/api/force"),
+        &json!({"link":"flange","force":[0.0,0.0,-120.0],"torque":[0.0,0.0,0.0],"duration_s":2.0}),
+    );
+    let (before, stopped) = until_protective_stop(&mut link, Duration::from_secs(5));
+    let t_stop = http_get_json(&format!("{sim}/api/state"))["time"]
+        .as_f64()
+        .unwrap();
+    let (cycles, joint) = stop_latency_cycles(&before, &stopped, &limits);
+    let ev = link
+        .events
+        .iter()
+        .find(|e| e["kind"] == "protective_stop")
+        .cloned()
+        .unwrap_or_else(|| {
+            link.wait_telemetry(Duration::from_secs(1), |_| true);
+            link.events
+                .iter()
+                .find(|e| e["kind"] == "protective_stop")
+                .cloned()
+                .expect("a protective_stop event")
+        });
+    println!(
+        "figure: push 120 N: protective stop {cycles} master cycles after the first telemetry over a threshold (joint {}), within {:.0} ms of drive-sim time from the push (upper bound: includes the HTTP round trips); {}",
+        joint.wrapping_add(1),
+        (t_stop - t0) * 1e3,
+        ev["message"]
+    );
+    assert!(
+        ev["message"].as_str().unwrap_or("").contains("collision"),
+        "{ev}"
+    );
+    assert!(
+        cycles <= MAX_STOP_CYCLES,
+        "stop {cycles} cycles after the crossing"
+    );
+    stopped_braked_and_needs_reset(&sys, &mut link, 20, || {});
+    drop(link);
+    sys.stop();
+}
+
+#[test]
+fn an_obstacle_in_the_path_is_a_protective_stop_before_the_flange_goes_deep() {
+    let sys = System::start(22);
+    let sim = sys.addr("drive_sim");
+    let (mut link, welcome) = enabled_operator(&sys, 500.0);
+    let limits = default_thresholds(&welcome);
+    let start = [0.0, -0.3, 0.8, 0.0, 0.6, 0.0];
+    let target = [0.0, 0.5, 0.8, 0.0, 0.6, 0.0];
+    let (_, end) = move_and_record(&mut link, 10, &start, 1.0);
+    assert_eq!(end, "enabled", "{:?}", link.events);
+    let pose = |link: &mut Link, id: u64, q: &[f64]| -> [f64; 3] {
+        let r = link.request(id, "fk", json!({ "joints": q }));
+        let p = &r["result"]["position"];
+        std::array::from_fn(|k| p[k].as_f64().expect("position"))
+    };
+    let a = pose(&mut link, 11, &start);
+    let b = pose(&mut link, 12, &target);
+    // A wall across the path, halfway, facing the start.
+    let d: Vec<f64> = (0..3).map(|k| a[k] - b[k]).collect();
+    let len = d.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!(len > 0.1, "the path is {len} m long");
+    let normal: Vec<f64> = d.iter().map(|v| v / len).collect();
+    let point: Vec<f64> = (0..3).map(|k| 0.5 * (a[k] + b[k])).collect();
+    let id = http_post_json(
+        &format!("{sim}/api/obstacles"),
+        &json!({"kind":"plane","point":point,"normal":normal,"stiffness":20000.0,"damping":200.0}),
+    );
+    let r = link.request(13, "move_j", json!({ "target": target, "speed": 0.3 }));
+    assert_eq!(r["ok"], true, "{r}");
+    let (before, stopped) = until_protective_stop(&mut link, Duration::from_secs(30));
+    let (cycles, joint) = stop_latency_cycles(&before, &stopped, &limits);
+    // How deep the flange went behind the wall, from the true plant.
+    std::thread::sleep(Duration::from_millis(300));
+    let s = http_get_json(&format!("{sim}/api/state"));
+    let p: Vec<f64> = (0..3)
+        .map(|k| s["flange"]["position"][k].as_f64().unwrap())
+        .collect();
+    let depth = -(0..3).map(|k| (p[k] - point[k]) * normal[k]).sum::<f64>();
+    println!(
+        "figure: obstacle plane 20 kN/m: protective stop {cycles} master cycles after the first telemetry over a threshold (joint {}), flange {:.1} mm behind the wall at rest (obstacle {id})",
+        joint.wrapping_add(1),
+        depth * 1e3
+    );
+    assert!(
+        cycles <= MAX_STOP_CYCLES,
+        "stop {cycles} cycles after the crossing"
+    );
+    assert!(
+        depth < 0.01,
+        "the flange went {:.1} mm into the wall",
+        depth * 1e3
+    );
+    let obstacle = id["id"].as_u64().expect("the obstacle's id");
+    stopped_braked_and_needs_reset(&sys, &mut link, 20, || {
+        ureq::delete(&format!("{sim}/api/obstacles/{obstacle}"))
+            .call()
+            .expect("DELETE the obstacle");
+    });
+    drop(link);
+    sys.stop();
+}
