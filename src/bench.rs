@@ -375,6 +375,7 @@ async fn system_rows(
         json!([-0.6, -1.3, 1.2, -0.3, 0.9, -0.2]),
     ];
     let mut k = 0;
+    let mut stops = Vec::new();
     while t0.elapsed().as_secs_f64() < run_s {
         request(&c, "move_j", json!({"target": poses[k % 2], "speed": 0.8})).await?;
         k += 1;
@@ -389,15 +390,36 @@ async fn system_rows(
         if c.with(|s| s.telemetry.as_ref().map(|t| t["state"] != "enabled"))
             .unwrap_or(true)
         {
+            // A stop is a finding, not the end of the bench: count it, say why,
+            // recover as an operator would, and go on.
             let t = c.with(|s| s.telemetry.clone()).unwrap_or_default();
-            bail!(
-                "the arm stopped during the run: {} {}",
+            stops.push(format!(
+                "{} after {:.1} s: {}",
                 t["state"],
+                t0.elapsed().as_secs_f64(),
                 t["faults"]
-            );
+            ));
+            request(&c, "reset", json!({})).await?;
+            wait_state(&c, "disabled", Duration::from_secs(10)).await?;
+            request(&c, "enable", json!({})).await?;
+            wait_state(&c, "enabled", Duration::from_secs(15)).await?;
         }
     }
     let moved = t0.elapsed().as_secs_f64();
+    row(
+        rows,
+        "safety",
+        format!(
+            "stops during the {moved:.0} s run (watchdog {} cycles)",
+            spec.env["MODARM_WATCHDOG_CYCLES"]
+        ),
+        if stops.is_empty() {
+            "none".into()
+        } else {
+            format!("{}: {}", stops.len(), stops.join("; "))
+        },
+        "none",
+    );
     let usage1: Vec<_> = stack
         .pids()
         .into_iter()
@@ -520,12 +542,11 @@ async fn system_rows(
         }
         wait_state(&c, "enabled", Duration::from_secs(10)).await?;
     }
-    let l = sorted(lat);
-    row(
+    latency_row(
         rows,
-        "latency",
-        format!("move_j sent → first RPDO1 whose target moved a count, incl. the jerk-limited start ({} of {reps})", l.len()),
-        format!("median {:.1} ms, max {:.1} ms", pct(&l, 0.5), l.last().copied().unwrap_or(f64::NAN)),
+        "move_j sent → first RPDO1 whose target moved a count, incl. the jerk-limited start",
+        lat,
+        reps,
         "≤ 2 cycles + profile start",
     );
 
@@ -548,19 +569,11 @@ async fn system_rows(
         }
         wait_state(&c, "enabled", Duration::from_secs(15)).await?;
     }
-    let l = sorted(lat);
-    row(
+    latency_row(
         rows,
-        "latency",
-        format!(
-            "enable sent → first RPDO1 with the new controlword ({} of {reps})",
-            l.len()
-        ),
-        format!(
-            "median {:.1} ms, max {:.1} ms",
-            pct(&l, 0.5),
-            l.last().copied().unwrap_or(f64::NAN)
-        ),
+        "enable sent → first RPDO1 with the new controlword",
+        lat,
+        reps,
         "≤ 2 cycles (4 ms)",
     );
 
@@ -597,25 +610,33 @@ async fn system_rows(
         request(&c, "enable", json!({})).await?;
         wait_state(&c, "enabled", Duration::from_secs(15)).await?;
     }
-    let l = sorted(lat);
-    row(
+    latency_row(
         rows,
-        "latency",
-        format!(
-            "estop sent → every drive reports quick stop active ({} of {reps})",
-            l.len()
-        ),
-        format!(
-            "median {:.1} ms, max {:.1} ms",
-            pct(&l, 0.5),
-            l.last().copied().unwrap_or(f64::NAN)
-        ),
+        "estop sent → every drive reports quick stop active",
+        lat,
+        reps,
         "≤ 3 cycles (6 ms)",
     );
     listener.abort();
     drop(c);
     tokio::task::block_in_place(|| drop(stack));
     Ok(())
+}
+
+/// One latency row: median and max of the samples, and how many of the tries gave one.
+fn latency_row(rows: &mut Vec<Row>, what: &str, lat: Vec<f64>, reps: usize, target: &'static str) {
+    let l = sorted(lat);
+    row(
+        rows,
+        "latency",
+        format!("{what} ({} of {reps})", l.len()),
+        format!(
+            "median {:.1} ms, max {:.1} ms",
+            pct(&l, 0.5),
+            l.last().copied().unwrap_or(f64::NAN)
+        ),
+        target,
+    );
 }
 
 fn last_rpdo(seen: &Seen, node: u32) -> Option<proto::canopen::Rpdo1> {

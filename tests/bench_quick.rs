@@ -8,6 +8,10 @@ fn the_quick_bench_measures_every_figure() {
     let out = Command::new(env!("CARGO_BIN_EXE_modarm"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["bench", "--quick", "--write", "-"])
+        // A check that the bench runs: on this shared VM the design's 3-cycle
+        // watchdog may stop the arm under load, which the bench reports as a
+        // finding and this test is not about.
+        .env("MODARM_WATCHDOG_CYCLES", "10")
         .args([
             "--logs",
             &format!("{}/bench-logs", env!("CARGO_TARGET_TMPDIR")),
@@ -27,6 +31,7 @@ fn the_quick_bench_measures_every_figure() {
         "CPU of a core while moving",
         "period jitter p50 / p99 / p99.9",
         "bus load",
+        "stops during the",
         "master cycle 2 ms",
         "read of the feedback block",
         "enable sent → first RPDO1",
