@@ -246,6 +246,13 @@ impl LoginLimiter {
     /// Records a failed login from `addr`.
     pub fn fail(&self, addr: IpAddr, now: Instant) {
         let mut map = lock(&self.failures);
+        // Many addresses failing once each must not grow the map without bound.
+        if map.len() >= 4096 {
+            map.retain(|_, q| {
+                q.back()
+                    .is_some_and(|t| now.duration_since(*t) < RATE_WINDOW)
+            });
+        }
         let q = map.entry(addr).or_default();
         q.push_back(now);
         while q.len() > RATE_LIMIT {
