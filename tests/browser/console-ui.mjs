@@ -127,9 +127,8 @@ try {
     await page.selectOption('#jog-frame', 'joint');
     await page.selectOption('#jog-step', '0');
     await page.fill('#jog-speed', '20');
-    const button = page.locator('#jog-plus-0');
-    const box = await button.boundingBox();
-    await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+    // hover() scrolls the button into view and puts the mouse on it; then press and hold.
+    await page.locator('#jog-plus-0').hover();
     await page.mouse.down();
     // Hold until the readout moved by a degree (or time out).
     await page.waitForFunction((b) => parseFloat(document.querySelector('#joint-0').textContent) > b + 1, before, { timeout: 15000 });
@@ -179,8 +178,7 @@ try {
 
   await step('a held jog stops when the window loses focus', async () => {
     await page.selectOption('#jog-step', '0');
-    const box = await page.locator('#jog-minus-0').boundingBox();
-    await page.mouse.move(box.x + box.width / 2, box.y + box.height / 2);
+    await page.locator('#jog-minus-0').hover();
     const before = await readJoint(0);
     await page.mouse.down();
     await page.waitForFunction((b) => parseFloat(document.querySelector('#joint-0').textContent) < b - 0.5, before, { timeout: 15000 });

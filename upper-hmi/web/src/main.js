@@ -265,6 +265,16 @@ async function loadModel(names) {
   }
 }
 
+/** Sets an element's text only when it changed, so a steady readout costs the browser nothing. */
+function setText(id, text) {
+  const e = $(id);
+  if (e && e.textContent !== text) e.textContent = text;
+}
+
+/** Readouts are redrawn at most this often (ms); the 3D view and plots see every sample. */
+const READOUT_MS = 50;
+let lastReadout = 0;
+
 function showTelemetry(t) {
   app.telemetry = t;
   app.lastTelemetryAt = Date.now();
@@ -272,45 +282,44 @@ function showTelemetry(t) {
   setState(t.state);
   const q = t.joints.map((j) => j.q);
   view.setJoints(q);
-  t.joints.forEach((j, i) => {
-    const cell = $(`joint-${i}`);
-    if (!cell) return;
-    const prismatic = app.assembly?.joints[i]?.kind === 'prismatic';
-    cell.textContent = prismatic ? fmt(j.q * 1000, 1) : fmt(j.q * DEG, 2);
-    $(`joint-tau-${i}`).textContent = fmt(j.tau, 2);
-    $(`joint-ext-${i}`).textContent = fmt(j.tau_ext, 2);
-    const drive = $(`joint-drive-${i}`);
-    drive.textContent = j.drive;
-  });
-  const [x, y, z] = t.tcp.position;
-  const [a, b, g] = t.tcp.rpy;
-  $('tcp-x').textContent = fmt(x * 1000, 1);
-  $('tcp-y').textContent = fmt(y * 1000, 1);
-  $('tcp-z').textContent = fmt(z * 1000, 1);
-  $('tcp-a').textContent = fmt(a * DEG, 2);
-  $('tcp-b').textContent = fmt(b * DEG, 2);
-  $('tcp-g').textContent = fmt(g * DEG, 2);
-  $('telemetry-seq').textContent = `#${t.seq}`;
   const faults = t.faults.length ? t.faults.join('; ') : 'none';
-  $('faults').textContent = faults;
   if (faults !== app.lastFaults) {
     if (t.faults.length) for (const f of t.faults) if (!app.lastFaults.includes(f)) raiseAlarm('fault', f);
     app.lastFaults = faults;
   }
-  if (t.bus) {
-    $('bus-load').textContent = `${fmt(t.bus.load * 100, 1)} %`;
-    $('bus-joints').textContent = String(t.bus.joints_found);
-    $('bus-cycles').textContent = `${t.bus.master_cycles} / ${t.bus.master_misses}`;
-    $('bus-status').textContent = `0x${t.bus.status.toString(16).padStart(4, '0')} / 0x${t.bus.fault.toString(16).padStart(4, '0')}`;
-    $('bus-status').classList.toggle('abnormal', t.bus.fault !== 0);
-  }
-  updateForceBars(t);
   plots.push(t);
   // The ghost of a move's target disappears once the arm is there.
   if (app.ghostTarget && app.ghostTarget.every((v, i) => Math.abs(v - q[i]) < 0.01) && t.state !== 'moving') {
     app.ghostTarget = null;
     view.setGhost(null);
   }
+  const now = performance.now();
+  if (now - lastReadout < READOUT_MS) return;
+  lastReadout = now;
+  t.joints.forEach((j, i) => {
+    const prismatic = app.assembly?.joints[i]?.kind === 'prismatic';
+    setText(`joint-${i}`, prismatic ? fmt(j.q * 1000, 1) : fmt(j.q * DEG, 2));
+    setText(`joint-tau-${i}`, fmt(j.tau, 2));
+    setText(`joint-ext-${i}`, fmt(j.tau_ext, 2));
+    setText(`joint-drive-${i}`, j.drive);
+  });
+  const [x, y, z] = t.tcp.position;
+  const [a, b, g] = t.tcp.rpy;
+  setText('tcp-x', fmt(x * 1000, 1));
+  setText('tcp-y', fmt(y * 1000, 1));
+  setText('tcp-z', fmt(z * 1000, 1));
+  setText('tcp-a', fmt(a * DEG, 2));
+  setText('tcp-b', fmt(b * DEG, 2));
+  setText('tcp-g', fmt(g * DEG, 2));
+  setText('telemetry-seq', `#${t.seq}`);
+  setText('faults', faults);
+  if (t.bus) {
+    setText('bus-load', `${fmt(t.bus.load * 100, 1)} %`);
+    setText('bus-joints', String(t.bus.joints_found));
+    setText('bus-cycles', `${t.bus.master_cycles} / ${t.bus.master_misses}`);
+    setText('bus-status', `0x${t.bus.status.toString(16).padStart(4, '0')} / 0x${t.bus.fault.toString(16).padStart(4, '0')}`);
+  }
+  if (!$('panel-force').hidden) updateForceBars(t);
 }
 
 function currentJoints() {
@@ -1032,7 +1041,7 @@ const view = new ArmView($('view3d'), (m) => { $('view-status').textContent = m;
 const builderView = new ArmView($('builder-view'), (m) => { $('builder-result').textContent = m; });
 const plots = new Plots($);
 // For tests and for anyone curious: what the 3D model shows now.
-window.modarmView = { jointValues: () => view.jointValues(), ghostValues: () => view.ghostValues() };
+window.modarmView = { jointValues: () => view.jointValues(), ghostValues: () => view.ghostValues(), frames: () => view.frames };
 
 async function whoAmI() {
   const r = await api('GET', '/api/me');

@@ -63,6 +63,8 @@ export class ArmView {
     this.jointNames = [];
     this.dirty = true;
     this.lastFrame = 0;
+    /** Frames drawn so far. */
+    this.frames = 0;
     this.obstacles = new THREE.Group();
     this.scene = new THREE.Scene();
     this.scene.background = new THREE.Color(0xdcdcdc);
@@ -98,6 +100,7 @@ export class ArmView {
       if (!this.dirty || t - this.lastFrame < FRAME_MS || !this.renderer) return;
       this.lastFrame = t;
       this.dirty = false;
+      this.frames++;
       this.renderer.render(this.scene, this.camera);
     };
     requestAnimationFrame(tick);
@@ -157,8 +160,10 @@ export class ArmView {
   /** Shows the arm at `q` (rad, telemetry order). */
   setJoints(q) {
     if (!this.robot) return;
+    // Encoder noise moves nothing visible: redraw only for changes over 0.01°.
     this.jointNames.forEach((n, i) => {
-      if (i < q.length && this.robot.joints[n].setJointValue(q[i])) this.dirty = true;
+      const j = this.robot.joints[n];
+      if (i < q.length && Math.abs(j.angle - q[i]) > 2e-4 && j.setJointValue(q[i])) this.dirty = true;
     });
   }
 
