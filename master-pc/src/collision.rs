@@ -216,6 +216,17 @@ impl CollisionDetector {
         &self.tau_ext
     }
 
+    /// The load at the flange the model includes.
+    pub fn payload(&self) -> Payload {
+        self.payload
+    }
+
+    /// Changes the load at the flange the model includes; the observer restarts.
+    pub fn set_payload(&mut self, payload: Payload) {
+        self.payload = payload;
+        self.reset();
+    }
+
     /// Restarts the observer (after a change of model, such as a new payload,
     /// or a gap in the feedback).
     pub fn reset(&mut self) {

@@ -6,7 +6,7 @@
 
 use std::sync::Arc;
 
-use kinematics::Assembly;
+use kinematics::{Assembly, Payload};
 use proto::hmi::{ErrorBody, ErrorCode, Jog, MoveJ, OperatorState};
 use proto::modbus::{to_micro, CommandWord, Feedback, Setpoints, MAX_JOINTS};
 use serde_json::{json, Value};
@@ -29,6 +29,39 @@ pub enum LinkInput<'a> {
     Exception(u8),
     /// No link to motion-ctrl (not connected, dropped or timed out).
     Down,
+}
+
+/// Heaviest payload `set_payload` accepts, kg.
+pub const MAX_PAYLOAD_KG: f64 = 10.0;
+/// Farthest centre of mass from the flange `set_payload` accepts, m.
+pub const MAX_PAYLOAD_COM_M: f64 = 0.5;
+
+/// A `set_payload` request's load, checked: a mass in 0–10 kg and a centre
+/// of mass (flange frame) within 0.5 m of the flange.
+pub fn payload_from_wire(p: &proto::hmi::Payload) -> Result<Payload, ErrorBody> {
+    if !(p.mass_kg.is_finite() && (0.0..=MAX_PAYLOAD_KG).contains(&p.mass_kg)) {
+        return Err(ErrorBody::new(
+            ErrorCode::BadRequest,
+            format!(
+                "mass_kg {} is outside 0–{MAX_PAYLOAD_KG} kg; give the mass of the tool and load in kg",
+                p.mass_kg
+            ),
+        ));
+    }
+    let com = nalgebra::Vector3::from(p.com);
+    if !(p.com.iter().all(|c| c.is_finite()) && com.norm() <= MAX_PAYLOAD_COM_M) {
+        return Err(ErrorBody::new(
+            ErrorCode::BadRequest,
+            format!(
+                "com {:?} is not within {MAX_PAYLOAD_COM_M} m of the flange; give the centre of mass in m in the flange frame",
+                p.com
+            ),
+        ));
+    }
+    Ok(Payload {
+        mass: p.mass_kg,
+        com,
+    })
 }
 
 /// The measured joint state, SI, decoded from the feedback.
@@ -87,6 +120,8 @@ pub enum ControlOp {
     Jog(Jog),
     /// Scale every motion's speed.
     SetSpeedOverride(f64),
+    /// The load at the flange the model (the external torque observer) uses.
+    SetPayload(Payload),
 }
 
 /// How the controller answered a command.
@@ -409,6 +444,19 @@ impl Controller {
                 }
                 done(self)
             }
+            ControlOp::SetPayload(p) => {
+                if self.planner.is_moving() || self.cartesian.is_some() {
+                    return Err(ErrorBody::new(
+                        ErrorCode::Busy,
+                        "a motion is running; set the payload while the arm stands (wait or send stop)",
+                    ));
+                }
+                self.collision.set_payload(p);
+                Ok(Reply::Done(json!({
+                    "mass_kg": p.mass,
+                    "com": [p.com.x, p.com.y, p.com.z],
+                })))
+            }
             ControlOp::SetSpeedOverride(v) => {
                 self.planner
                     .set_override_during(v, self.cartesian.is_some())?;
@@ -695,6 +743,81 @@ mod tests {
         assert_eq!(sp.target[0], to_micro(0.01));
         let shut = c.shutdown_setpoints();
         assert_eq!(shut.command, CommandWord(CommandWord::QUICK_STOP));
+    }
+
+    #[test]
+    fn set_payload_changes_the_observer_s_model_and_is_refused_while_moving() {
+        // The arm carries 4 kg more than the catalog says: its sensors read
+        // that load, which is an external torque to a model without it.
+        let q = [0.0, -0.4, 0.9, 0.0, 0.5, 0.0];
+        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
+        let heavy = Payload::at_flange(a.payload().mass + 4.0);
+        let mut g = [0.0; 6];
+        a.gravity_torques_into(&q, &heavy, &mut g);
+        let mut c = Controller::new(
+            Arc::new(a.clone()),
+            Planner::new(&a),
+            [f64::INFINITY; MAX_JOINTS],
+        );
+        let fb = |sp: &Setpoints, drive: Cia402State| {
+            let mut f = feedback(sp, drive, &q);
+            for j in 0..6 {
+                f.joints[j].torque = (g[j] * 1e3).round() as i32;
+            }
+            f
+        };
+        let run = |c: &mut Controller, cycles: usize| {
+            for _ in 0..cycles {
+                let sp = *c.setpoints();
+                c.update(
+                    LinkInput::Feedback(&fb(&sp, Cia402State::OperationEnabled)),
+                    DT,
+                );
+            }
+        };
+        run(&mut c, 100);
+        let before = c.snapshot().tau_ext[1];
+        assert!(before.abs() > 5.0, "{before}");
+        let bad = payload_from_wire(&proto::hmi::Payload {
+            mass_kg: 12.0,
+            com: [0.0; 3],
+        })
+        .unwrap_err();
+        assert_eq!(bad.code, ErrorCode::BadRequest);
+        assert!(bad.message.contains("mass_kg 12"), "{}", bad.message);
+        assert!(payload_from_wire(&proto::hmi::Payload {
+            mass_kg: 1.0,
+            com: [0.0, 0.0, 0.8],
+        })
+        .is_err());
+        let p = payload_from_wire(&proto::hmi::Payload {
+            mass_kg: heavy.mass,
+            com: [0.0; 3],
+        })
+        .unwrap();
+        let Reply::Done(v) = c.command(ControlOp::SetPayload(p)).unwrap() else {
+            panic!()
+        };
+        assert_eq!(v["mass_kg"], heavy.mass);
+        run(&mut c, 100);
+        let after = c.snapshot().tau_ext[1];
+        assert!(after.abs() < 0.2, "{after}");
+        // Not while a motion runs.
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&fb(&sp, Cia402State::SwitchOnDisabled)),
+            DT,
+        );
+        c.command(ControlOp::Enable).unwrap();
+        run(&mut c, 3);
+        assert_eq!(c.state(), OperatorState::Enabled);
+        c.command(ControlOp::MoveJ(MoveJ {
+            target: vec![0.3, -0.4, 0.9, 0.0, 0.5, 0.0],
+            speed: None,
+        }))
+        .unwrap();
+        let e = c.command(ControlOp::SetPayload(p)).unwrap_err();
+        assert_eq!(e.code, ErrorCode::Busy);
     }
 
     #[test]

@@ -547,7 +547,11 @@ impl Ctx {
                 });
                 return None;
             }
-            Command::RunProgram(_) | Command::SetMode(_) | Command::SetPayload(_) => {
+            Command::SetPayload(p) => match crate::controller::payload_from_wire(&p) {
+                Ok(payload) => ControlOp::SetPayload(payload),
+                Err(e) => return Some(Err(e)),
+            },
+            Command::RunProgram(_) | Command::SetMode(_) => {
                 return Some(Err(not_available(&req.op)))
             }
         };

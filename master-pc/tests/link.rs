@@ -974,11 +974,12 @@ async fn a_collision_is_a_protective_stop_that_needs_reset() {
             .expect("a quick stop was written");
         // The fake answers each transaction with the torques of the one
         // before: the push is seen in the transaction after it is set, the
-        // estimate crosses within a few filter steps, and the quick stop is
-        // in the next transaction written; a block repeated by a stalled
-        // cycle holds the crossing back for up to 4 more (the observer's
-        // settling after a disturbed sample).
-        assert!(first_qs <= 12, "quick stop after {first_qs} transactions");
+        // estimate of a 40 N·m step crosses 15 N·m after 0.47 time
+        // constants (6 cycles), the second update over it stops, and the
+        // quick stop is in the next transaction written; a block repeated
+        // by a stalled cycle holds the crossing back for up to 4 more (the
+        // observer's settling after a disturbed sample).
+        assert!(first_qs <= 14, "quick stop after {first_qs} transactions");
     }
     let t = c.state("protective_stop").await;
     assert!(t["joints"][1]["tau_ext"].as_f64().unwrap() > 15.0, "{t}");
