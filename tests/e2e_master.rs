@@ -397,3 +397,64 @@ fn an_obstacle_in_the_path_is_a_protective_stop_before_the_flange_goes_deep() {
     drop(link);
     sys.stop();
 }
+
+/// The mean |tau_ext| of joint 2 over the next `n` telemetry messages.
+fn mean_tau_ext_2(link: &mut Link, n: usize) -> f64 {
+    let mut sum = 0.0;
+    for _ in 0..n {
+        let t = link.wait_telemetry(Duration::from_secs(5), |_| true);
+        assert_eq!(t["state"], "enabled", "{t}");
+        sum += tau_ext(&t)[1];
+    }
+    sum / n as f64
+}
+
+#[test]
+fn set_payload_puts_a_real_load_into_the_model_of_the_collision_observer() {
+    let sys = System::start(23);
+    let sim = sys.addr("drive_sim");
+    let (mut link, _) = enabled_operator(&sys, 100.0);
+    let (_, end) = move_and_record(&mut link, 10, &[0.0, -0.3, 0.9, 0.0, 0.6, 0.0], 1.0);
+    assert_eq!(end, "enabled");
+    let catalog = http_get_json(&format!("{sim}/api/state"))["payload"]["mass_kg"]
+        .as_f64()
+        .expect("payload");
+    let base = mean_tau_ext_2(&mut link, 50);
+    // A 1.2 kg gripper goes on the flange without telling the master.
+    let mass = catalog + 1.2;
+    http_post_json(
+        &format!("{sim}/api/payload"),
+        &json!({"mass_kg": mass, "com": [0.0, 0.0, 0.0]}),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let unannounced = mean_tau_ext_2(&mut link, 50);
+    let r = link.request(
+        11,
+        "set_payload",
+        json!({"mass_kg": mass, "com": [0.0, 0.0, 0.0]}),
+    );
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(r["result"]["mass_kg"], json!(mass), "{r}");
+    std::thread::sleep(Duration::from_millis(300));
+    let announced = mean_tau_ext_2(&mut link, 50);
+    println!(
+        "figure: joint 2 mean tau_ext at rest: {base:.2} N·m; with 1.2 kg more on the flange {unannounced:.2} N·m; after set_payload {announced:.2} N·m"
+    );
+    assert!((unannounced - base).abs() > 3.0, "{unannounced} vs {base}");
+    assert!(announced.abs() < 1.0, "{announced}");
+    let r = link.request(
+        12,
+        "set_payload",
+        json!({"mass_kg": 80.0, "com": [0.0, 0.0, 0.0]}),
+    );
+    assert_eq!(r["error"]["code"], "bad_request", "{r}");
+    assert!(
+        r["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("mass_kg 80"),
+        "{r}"
+    );
+    drop(link);
+    sys.stop();
+}
