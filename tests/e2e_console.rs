@@ -1,6 +1,6 @@
 //! End to end in a real browser: Debian's Chromium, driven by playwright-core, logs in at the
 //! console's login page (a wrong password first), enables the arm, sends a MoveJ in degrees and
-//! sees the joint readouts arrive.
+//! sees the joint readouts arrive; then a viewer logs in and its move is refused by the console.
 
 mod support;
 
@@ -52,5 +52,6 @@ fn console_page_moves_the_arm_in_chromium() {
     assert!(text.contains("wrong password refused"), "{text}");
     assert!(text.contains("logged in as admin"), "{text}");
     assert!(text.contains("joints shown"), "{text}");
+    assert!(text.contains("viewer's move refused"), "{text}");
     sys.stop();
 }

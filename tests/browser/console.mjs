@@ -1,5 +1,5 @@
 // Drives the console in real Chromium: log in (a wrong password first), enable, MoveJ in
-// degrees, and watch the readouts arrive.
+// degrees, and watch the readouts arrive; then a viewer logs in and its move is refused.
 // Usage: node console.mjs SCREENSHOT_PATH, then the console's URL as one line on stdin;
 // MODARM_CONSOLE_USER and MODARM_CONSOLE_PASSWORD name the login (default admin and
 // the tests' MODARM_ADMIN_PASSWORD).
@@ -77,6 +77,46 @@ try {
   const tcp = await Promise.all(['x', 'y', 'z'].map((k) => page.textContent(`#tcp-${k}`)));
   console.log(`joints shown: ${shown.join(' | ')}; tcp mm: ${tcp.join(' | ')}`);
   if (shot) await page.screenshot({ path: shot });
+
+  // A viewer: the administrator creates one, logs out, and the viewer logs in at /login.
+  const created = await page.evaluate(async () => (await fetch('/api/users', {
+    method: 'POST',
+    headers: { 'Content-Type': 'application/json' },
+    body: JSON.stringify({ user: 'e2e-viewer', password: 'e2e-viewer-pw', role: 'viewer' }),
+  })).status);
+  if (created !== 201) throw new Error(`creating the viewer answered HTTP ${created}`);
+  await page.evaluate(() => fetch('/api/logout', { method: 'POST' }));
+  await page.goto(url);
+  await page.waitForURL(/\/login$/, { timeout: 10000 });
+  await page.fill('#login-user', 'e2e-viewer');
+  await page.fill('#login-password', 'e2e-viewer-pw');
+  await page.click('#btn-login');
+  await page.waitForURL((u) => u.pathname === '/', { timeout: 10000 });
+  // The viewer's browser, with its own session cookie, asks for a move on a WebSocket
+  // of its own: the console refuses it itself, and the arm stays where it is.
+  const refusal = await page.evaluate(() => new Promise((resolve, reject) => {
+    const ws = new WebSocket(`ws://${location.host}/ws`);
+    const timer = setTimeout(() => reject(new Error('no answer to the viewer\'s move_j within 10 s')), 10000);
+    ws.onmessage = (ev) => {
+      const m = JSON.parse(ev.data);
+      if (m.type === 'welcome') {
+        ws.send(JSON.stringify({ type: 'request', id: 1, op: 'move_j', args: { target: [0, 0, 0, 0, 0, 0], speed: 0.5 } }));
+      } else if (m.type === 'response' && m.id === 1) {
+        clearTimeout(timer);
+        ws.close();
+        resolve({ role: 'viewer', ok: m.ok, code: m.error?.code, message: m.error?.message });
+      }
+    };
+    ws.onerror = () => reject(new Error('the viewer\'s WebSocket failed'));
+  }));
+  if (refusal.ok !== false || refusal.code !== 'unauthorized') {
+    throw new Error(`the viewer's move_j was not refused: ${JSON.stringify(refusal)}`);
+  }
+  console.log(`viewer's move refused: ${refusal.message}`);
+  const still = await page.evaluate(async () => (await (await fetch('/api/state')).json()).joints.map((j) => j.q * 180 / Math.PI));
+  if (!target.every((deg, j) => Math.abs(still[j] - deg) < 0.05)) {
+    throw new Error(`the arm moved after the viewer's refused move: ${still}`);
+  }
 } catch (e) {
   await fail(e.message);
 }
