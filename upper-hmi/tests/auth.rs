@@ -227,7 +227,7 @@ async fn a_console_without_an_administrator_needs_the_admin_password() {
     config.master = master.addr.to_string();
     let console = Console::start_with(config.clone()).await;
     console.login("admin", "first-password").await;
-    console.stop().await;
+    console.stop_keeping_data().await;
     config.admin_password = Some(AdminPassword("second-password".into()));
     let console = Console::start_with(config).await;
     console.login("admin", "first-password").await;

@@ -245,6 +245,8 @@ impl Answer {
 /// A running console.
 pub struct Console {
     pub addr: SocketAddr,
+    /// The console's data directory, removed when the console stops.
+    data_dir: Option<std::path::PathBuf>,
     stop: Option<oneshot::Sender<()>>,
     task: JoinHandle<Result<(), upper_hmi::Error>>,
 }
@@ -258,6 +260,7 @@ impl Console {
     }
 
     pub async fn start_with(config: Config) -> Console {
+        let data_dir = config.data_dir.clone();
         let server = Server::bind(config).await.unwrap();
         let addr = server.local_addr();
         let (stop, stopped) = oneshot::channel();
@@ -266,6 +269,7 @@ impl Console {
         }));
         Console {
             addr,
+            data_dir,
             stop: Some(stop),
             task,
         }
@@ -400,6 +404,12 @@ impl Console {
         }
     }
 
+    /// Stops the console but keeps its data directory, for a restart on the same database.
+    pub async fn stop_keeping_data(mut self) {
+        self.data_dir = None;
+        self.stop().await;
+    }
+
     pub async fn stop(mut self) {
         let _ = self.stop.take().unwrap().send(());
         tokio::time::timeout(WAIT, self.task)
@@ -407,6 +417,9 @@ impl Console {
             .expect("the console did not stop in time")
             .unwrap()
             .unwrap();
+        if let Some(d) = self.data_dir.take() {
+            let _ = std::fs::remove_dir_all(d);
+        }
     }
 }
 
