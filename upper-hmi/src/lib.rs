@@ -9,8 +9,12 @@
 //! upstream link, with its request ids rewritten so browsers cannot collide.
 //!
 //! Every browser logs in ([`auth`], [`api`]): users, the audit log and
-//! programs live in SQLite under `--data-dir` ([`store`]); a viewer sees
-//! everything and commands nothing.
+//! programs live in SQLite under `--data-dir` ([`store`], [`programs`]); a
+//! viewer sees everything and commands nothing. The simulator panel reaches
+//! drive-sim only through [`sim`]'s proxy of the §2.4 calls; the 3D view and
+//! the assembly builder get their URDF, FK and IK from the pure `kinematics`
+//! crate ([`builder`]), which never touches the arm. docs/console.md is the
+//! HTTP API.
 
 pub mod api;
 pub mod assets;
