@@ -58,18 +58,18 @@ fn main() {
             }
         }
         None => {
-            // Try again on every build until Node.js is there: a sentinel that never exists.
-            println!("cargo:rerun-if-changed=web/.node-missing-rebuild-when-node-is-installed");
+            // Cargo reruns this script only when a source changes, so a build after installing
+            // Node.js needs a nudge: the warning and the page say which.
             if dist.join("index.html").is_file() {
                 if newest(&web, SOURCES) > mtime(&dist.join("index.html")) {
                     println!(
-                        "cargo:warning=Node.js/npm not found: embedding upper-hmi/web/dist as it is, but it is older than the app's sources; install Node.js (apt-get install nodejs npm) and build again"
+                        "cargo:warning=Node.js/npm not found: embedding upper-hmi/web/dist as it is, but it is older than the app's sources; install Node.js (apt-get install nodejs npm), then `touch upper-hmi/web/package.json` and build again"
                     );
                 }
                 true
             } else {
                 println!(
-                    "cargo:warning=Node.js/npm not found: the console is built without its browser app and serves a page that says so; install Node.js (apt-get install nodejs npm) and build again"
+                    "cargo:warning=Node.js/npm not found: the console is built without its browser app and serves a page that says so; install Node.js (apt-get install nodejs npm), then `touch upper-hmi/web/package.json` and build again"
                 );
                 false
             }

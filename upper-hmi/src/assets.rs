@@ -26,8 +26,9 @@ so <code>upper-hmi/web</code> (the console's JavaScript, built with npm) could n
 The arm is not affected: master-pc, motion-ctrl and the drives run as usual, and the
 WebSocket at <code>/ws</code> works.</p>
 <p>To get the console, install Node.js and npm and build again:</p>
-<pre>apt-get install nodejs npm     # or bash .ci/setup
-cargo build --release          # upper-hmi/build.rs runs npm ci and npm run build</pre>
+<pre>apt-get install nodejs npm          # or bash .ci/setup
+touch upper-hmi/web/package.json    # so that cargo runs upper-hmi/build.rs again
+cargo build --release               # build.rs runs npm ci and npm run build</pre>
 <p>Or build the app by hand with <code>npm ci &amp;&amp; npm run build</code> in <code>upper-hmi/web</code>;
 a later <code>cargo build</code> embeds <code>upper-hmi/web/dist</code> even where npm is missing.</p>
 </body></html>
@@ -76,18 +77,65 @@ pub async fn serve(uri: Uri) -> Response {
 mod tests {
     use super::*;
 
+    /// GET `path` from [`serve`]: status, content type and body.
+    fn get(path: &str) -> (StatusCode, String, Vec<u8>) {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .expect("runtime");
+        rt.block_on(async {
+            let r = serve(path.parse().expect("uri")).await;
+            let status = r.status();
+            let ct = r
+                .headers()
+                .get(header::CONTENT_TYPE)
+                .map(|v| v.to_str().unwrap_or("").to_string())
+                .unwrap_or_default();
+            let body = axum::body::to_bytes(r.into_body(), usize::MAX)
+                .await
+                .expect("body");
+            (status, ct, body.to_vec())
+        })
+    }
+
     #[test]
-    fn the_root_is_never_empty() {
+    fn the_root_is_never_an_empty_page() {
+        let (status, ct, body) = get("/");
+        assert_eq!(status, StatusCode::OK);
+        assert!(ct.starts_with("text/html"), "{ct}");
+        let text = String::from_utf8(body).expect("utf-8");
         if BUILT_WITH_NODE {
-            let (ct, body) = lookup("/").expect("index.html is embedded");
-            assert!(ct.starts_with("text/html"));
-            let text = std::str::from_utf8(body).expect("utf-8");
             assert!(text.contains("/app.js"), "index.html loads the app");
-            assert!(lookup("/app.js").is_some_and(|(_, b)| !b.is_empty()));
-            assert!(lookup("/app.css").is_some());
+            assert!(text.contains("id=\"btn-estop\""));
         } else {
-            assert!(NO_NODE_PAGE.contains("built without Node.js"));
+            assert!(text.contains("built without Node.js"), "{text}");
+            assert!(text.contains("apt-get install nodejs npm"));
         }
-        assert!(lookup("/no-such-file.js").is_none());
+    }
+
+    #[test]
+    fn the_app_files_are_served_with_their_types() {
+        if !BUILT_WITH_NODE {
+            // Built without Node.js: only the page that says so exists.
+            assert_eq!(get("/app.js").0, StatusCode::NOT_FOUND);
+            return;
+        }
+        let (status, ct, body) = get("/app.js");
+        assert_eq!(status, StatusCode::OK);
+        assert!(ct.starts_with("text/javascript"), "{ct}");
+        assert!(
+            body.len() > 100_000,
+            "the bundle holds three.js: {} bytes",
+            body.len()
+        );
+        let (status, ct, _) = get("/app.css");
+        assert_eq!(status, StatusCode::OK);
+        assert!(ct.starts_with("text/css"), "{ct}");
+    }
+
+    #[test]
+    fn unknown_paths_are_404_with_a_hint() {
+        let (status, _, body) = get("/no-such-file.js");
+        assert_eq!(status, StatusCode::NOT_FOUND);
+        assert!(String::from_utf8_lossy(&body).contains("the console is at /"));
     }
 }
