@@ -36,6 +36,8 @@ fn operator_console_in_chromium() {
         panic!("this modarm was built without Node.js, so it has no console app to test: install nodejs and npm (bash .ci/setup) and build again");
     }
     let shots = format!("{}/screenshots", env!("CARGO_TARGET_TMPDIR"));
+    // Only this run's screenshots: a failed step from an earlier run must not linger.
+    let _ = std::fs::remove_dir_all(&shots);
     let mut node = Command::new("node")
         .arg(format!("{dir}/console-ui.mjs"))
         .arg(&shots)
