@@ -72,6 +72,13 @@ pub fn op_changes_state(op: &str) -> bool {
     !READ_ONLY_OPS.contains(&op)
 }
 
+/// Whether a viewer may send `op`: the read-only operations, and the
+/// emergency stop, which works from every station as on a real cell
+/// (master-pc takes it from observers too). Releasing it needs an operator.
+pub fn viewer_may_send(op: &str) -> bool {
+    !op_changes_state(op) || op == "estop"
+}
+
 /// Hashes `password` with argon2id and a fresh random salt, as a PHC string.
 pub fn hash_password(password: &str) -> String {
     Argon2::default()
@@ -324,6 +331,8 @@ mod tests {
         assert!(!op_changes_state("fk"));
         assert!(op_changes_state("move_j"));
         assert!(op_changes_state("estop"));
+        assert!(viewer_may_send("estop") && viewer_may_send("ik"));
+        assert!(!viewer_may_send("estop_release") && !viewer_may_send("move_j"));
     }
 
     #[test]

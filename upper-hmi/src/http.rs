@@ -375,8 +375,8 @@ async fn on_text(app: &AppState, browser: BrowserId, token: &str, text: &str) {
                 None => Some(
                     "your session has ended (logged out, expired or the user was removed); log in again at /login".to_string(),
                 ),
-                Some(w) if !w.role.can_operate() && auth::op_changes_state(&request.op) => Some(format!(
-                    "{} is a viewer: {} changes the arm's state and needs an operator; only {} are open to viewers",
+                Some(w) if !w.role.can_operate() && !auth::viewer_may_send(&request.op) => Some(format!(
+                    "{} is a viewer: {} changes the arm's state and needs an operator; only {} and estop are open to viewers",
                     w.user,
                     request.op,
                     auth::READ_ONLY_OPS.join(", ")

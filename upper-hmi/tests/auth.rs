@@ -158,7 +158,7 @@ async fn the_websocket_needs_a_session_and_the_consoles_origin() {
 }
 
 #[tokio::test]
-async fn a_viewer_reads_but_its_commands_never_reach_the_master() {
+async fn a_viewer_reads_and_may_stop_but_its_other_commands_never_reach_the_master() {
     let mut master = FakeMaster::start().await;
     let console = Console::start(master.addr, TOKEN).await;
     let viewer = console.user("vera", "viewer").await;
@@ -173,7 +173,7 @@ async fn a_viewer_reads_but_its_commands_never_reach_the_master() {
     for (id, op, args) in [
         (1, "move_j", json!({"target": [0.0, 0.0]})),
         (2, "enable", json!({})),
-        (3, "estop", json!({})),
+        (3, "estop_release", json!({})),
     ] {
         b.request(id, op, args).await;
         let r = b.next_of("response").await;
@@ -189,6 +189,11 @@ async fn a_viewer_reads_but_its_commands_never_reach_the_master() {
     b.request(4, "fk", json!({"joints": [0.0, 0.0]})).await;
     let (_, seen) = master.next_request().await;
     assert_eq!(seen.op, "fk");
+    assert_eq!(b.next_of("response").await["ok"], true);
+    // The emergency stop works from every station, a viewer's included.
+    b.request(5, "estop", json!({})).await;
+    let (_, seen) = master.next_request().await;
+    assert_eq!(seen.op, "estop");
     assert_eq!(b.next_of("response").await["ok"], true);
     console.stop().await;
 }
