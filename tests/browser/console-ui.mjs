@@ -134,12 +134,13 @@ try {
     await page.waitForFunction((b) => parseFloat(document.querySelector('#joint-0').textContent) > b + 1, before, { timeout: 15000 });
     await page.mouse.up();
     await stateIs('enabled', 10000);
+    // Readouts refresh ten times a second: let one pass, then the joint must stay put.
+    await page.waitForTimeout(300);
     const after = await readJoint(0);
-    // Released: the joint stays where it stopped.
-    await page.waitForTimeout(500);
+    await page.waitForTimeout(600);
     const settled = await readJoint(0);
     console.log(`jog: J1 ${before}° -> ${after}° (settled ${settled}°)`);
-    if (Math.abs(settled - after) > 1) throw new Error(`J1 went on moving after release: ${after}° then ${settled}°`);
+    if (Math.abs(settled - after) > 0.1) throw new Error(`J1 went on moving after release: ${after}° then ${settled}°`);
   });
 
   const target = [20, -60, 45, 10, 30, -15];
@@ -185,11 +186,12 @@ try {
     await page.evaluate(() => window.dispatchEvent(new Event('blur')));
     // The button is still held, but the jog stopped.
     await stateIs('enabled', 10000);
+    await page.waitForTimeout(300);
     const stopped = await readJoint(0);
     await page.waitForTimeout(600);
     const later = await readJoint(0);
     await page.mouse.up();
-    if (Math.abs(later - stopped) > 0.5) throw new Error(`J1 kept moving after the blur: ${stopped}° then ${later}°`);
+    if (Math.abs(later - stopped) > 0.1) throw new Error(`J1 kept moving after the blur: ${stopped}° then ${later}°`);
     await logHas('jog stopped: the window lost focus');
   });
 

@@ -271,14 +271,16 @@ function setText(id, text) {
   if (e && e.textContent !== text) e.textContent = text;
 }
 
-/** Readouts are redrawn at most this often (ms); the 3D view and plots see every sample. */
-const READOUT_MS = 50;
+/** Readouts are redrawn at most this often (ms): ten a second is plenty for a person to read; the 3D view and plots see every sample. */
+const READOUT_MS = 100;
 let lastReadout = 0;
 
 function showTelemetry(t) {
   app.telemetry = t;
   app.lastTelemetryAt = Date.now();
   document.body.classList.remove('stale');
+  // A change of state shows the readouts at once, so they agree with the banner.
+  const changed = t.state !== app.state;
   setState(t.state);
   const q = t.joints.map((j) => j.q);
   view.setJoints(q);
@@ -294,7 +296,7 @@ function showTelemetry(t) {
     view.setGhost(null);
   }
   const now = performance.now();
-  if (now - lastReadout < READOUT_MS) return;
+  if (!changed && now - lastReadout < READOUT_MS) return;
   lastReadout = now;
   t.joints.forEach((j, i) => {
     const prismatic = app.assembly?.joints[i]?.kind === 'prismatic';
