@@ -193,8 +193,12 @@ export class ArmView {
 
   /** Draws the simulator's obstacles ({id, obstacle:{kind, …}} as drive-sim reports them). */
   setObstacles(list) {
+    const key = JSON.stringify(list || []);
+    if (key === this.obstacleKey) return;
+    this.obstacleKey = key;
+    for (const m of this.obstacles.children) m.geometry.dispose();
     this.obstacles.clear();
-    const mat = new THREE.MeshStandardMaterial({ color: 0x8a7a66, transparent: true, opacity: 0.55 });
+    const mat = this.obstacleMaterial ??= new THREE.MeshStandardMaterial({ color: 0x8a7a66, transparent: true, opacity: 0.55 });
     for (const { obstacle: o } of list || []) {
       if (o.kind === 'plane') {
         const m = new THREE.Mesh(new THREE.BoxGeometry(1.6, 1.6, 0.01), mat);
