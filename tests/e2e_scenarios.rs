@@ -1,6 +1,8 @@
 //! The scenario library, run by `modarm scenario run` against systems it starts
 //! itself; and the runner's own checks, which must fail.
 
+mod support;
+
 use std::process::Command;
 
 use serde_json::Value;
@@ -79,4 +81,47 @@ fn the_runner_fails_what_does_not_hold() {
         "{error}"
     );
     assert!(xml.contains("failures=\"2\""), "{xml}");
+}
+
+#[test]
+fn scenarios_run_through_a_running_consoles_api_with_target() {
+    let sys = support::System::start(41);
+    let dir = env!("CARGO_TARGET_TMPDIR");
+    let json = format!("{dir}/scenarios-target.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_modarm"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["scenario", "run", "--target", &sys.addr("console")])
+        .args([
+            "--user",
+            "admin",
+            "--password",
+            "e2e-admin",
+            "--json",
+            &json,
+        ])
+        .args([
+            "tests/scenarios/05-emergency-stops.toml",
+            "tests/scenarios/06a-kill-master-pc.toml",
+        ])
+        .output()
+        .expect("modarm runs");
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    let results: Vec<Value> =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("results written"))
+            .expect("results are JSON");
+    assert_eq!(results.len(), 2, "{text}");
+    // Requests over the console's WebSocket and drive-sim's faults through
+    // its proxy: the emergency-stop scenario passes as it does locally.
+    assert_eq!(results[0]["passed"], Value::Bool(true), "{text}");
+    // A step that needs the processes cannot run through a console: it fails
+    // with the reason, it is not skipped.
+    assert_eq!(results[1]["passed"], Value::Bool(false), "{text}");
+    let why = results[1]["failure"].as_str().unwrap_or_default();
+    assert!(
+        why.contains("needs a system the runner starts itself"),
+        "{why}"
+    );
+    assert!(!out.status.success());
+    sys.stop();
 }

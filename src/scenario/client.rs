@@ -32,7 +32,7 @@ pub struct Seen {
 
 /// One open link.
 pub struct Client {
-    writer: tokio::sync::Mutex<OwnedWriteHalf>,
+    writer: tokio::sync::Mutex<Writer>,
     seen: Arc<Mutex<Seen>>,
     /// Bumped on every message, so waiters wake.
     changes: watch::Receiver<u64>,
@@ -58,8 +58,19 @@ pub enum Hello {
     Refused(Value),
 }
 
+/// Where a client writes: master-pc's TCP link, or the console's WebSocket.
+enum Writer {
+    Tcp(OwnedWriteHalf),
+    Ws(futures::stream::SplitSink<WsStream, tokio_tungstenite::tungstenite::Message>),
+}
+
+type WsStream = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<TcpStream>>;
+
+/// One message as text, or why the link ended.
+type Line = Result<String, String>;
+
 impl Client {
-    /// Connects and says hello.
+    /// Connects to master-pc's NDJSON link and says hello.
     pub async fn connect(
         addr: &str,
         token: &str,
@@ -77,13 +88,74 @@ impl Client {
             hello["client_id"] = json!(id);
         }
         wr.write_all(format!("{hello}\n").as_bytes()).await?;
-        let mut lines = BufReader::new(rd).lines();
-        let first = tokio::time::timeout(Duration::from_secs(10), lines.next_line())
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel::<Line>();
+        tokio::spawn(async move {
+            let mut lines = BufReader::new(rd).lines();
+            loop {
+                let l = match lines.next_line().await {
+                    Ok(Some(l)) => Ok(l),
+                    Ok(None) => Err("master-pc closed the link".to_string()),
+                    Err(e) => Err(format!("the link failed: {e}")),
+                };
+                let end = l.is_err();
+                if tx.send(l).is_err() || end {
+                    return;
+                }
+            }
+        });
+        Self::start(Writer::Tcp(wr), rx, &format!("master-pc at {addr}")).await
+    }
+
+    /// Connects to the console's WebSocket with a session cookie (from
+    /// `POST /api/login`), as a browser of that console would.
+    pub async fn connect_console(base: &str, cookie: &str) -> anyhow::Result<Hello> {
+        use futures::StreamExt;
+        use tokio_tungstenite::tungstenite::{client::IntoClientRequest, Message};
+        let base = base.trim_end_matches('/');
+        let ws_url = format!("{}/ws", base.replacen("http://", "ws://", 1));
+        let mut req = ws_url.as_str().into_client_request()?;
+        req.headers_mut().insert("cookie", cookie.parse()?);
+        req.headers_mut().insert("origin", base.parse()?);
+        let (ws, _) = tokio::time::timeout(
+            Duration::from_secs(5),
+            tokio_tungstenite::connect_async(req),
+        )
+        .await
+        .map_err(|_| anyhow!("the console's WebSocket at {ws_url} took over 5 s"))?
+        .with_context(|| format!("cannot open the console's WebSocket at {ws_url}"))?;
+        let (sink, mut stream) = ws.split();
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel::<Line>();
+        tokio::spawn(async move {
+            loop {
+                let l = match stream.next().await {
+                    Some(Ok(Message::Text(t))) => Ok(t.to_string()),
+                    Some(Ok(Message::Close(_))) | None => {
+                        Err("the console closed the WebSocket".to_string())
+                    }
+                    Some(Ok(_)) => continue,
+                    Some(Err(e)) => Err(format!("the WebSocket failed: {e}")),
+                };
+                let end = l.is_err();
+                if tx.send(l).is_err() || end {
+                    return;
+                }
+            }
+        });
+        Self::start(Writer::Ws(sink), rx, &format!("the console at {base}")).await
+    }
+
+    async fn start(
+        writer: Writer,
+        mut rx: tokio::sync::mpsc::UnboundedReceiver<Line>,
+        peer: &str,
+    ) -> anyhow::Result<Hello> {
+        let first = tokio::time::timeout(Duration::from_secs(10), rx.recv())
             .await
-            .map_err(|_| anyhow!("master-pc at {addr} sent nothing within 10 s of hello"))??
-            .ok_or_else(|| anyhow!("master-pc at {addr} closed the link after hello"))?;
+            .map_err(|_| anyhow!("{peer} sent nothing within 10 s"))?
+            .ok_or_else(|| anyhow!("{peer} closed the link at once"))?
+            .map_err(|why| anyhow!("{peer}: {why}"))?;
         let first: Value = serde_json::from_str(&first)
-            .with_context(|| format!("master-pc's answer to hello is not JSON: {first:.200}"))?;
+            .with_context(|| format!("{peer}'s first message is not JSON: {first:.200}"))?;
         if first["type"] != "welcome" {
             return Ok(Hello::Refused(first));
         }
@@ -93,8 +165,8 @@ impl Client {
             let seen = seen.clone();
             tokio::spawn(async move {
                 let why = loop {
-                    match lines.next_line().await {
-                        Ok(Some(line)) => {
+                    match rx.recv().await {
+                        Some(Ok(line)) => {
                             let mut s = seen.lock().expect("not poisoned");
                             match serde_json::from_str::<Value>(&line) {
                                 Ok(m) => match m["type"].as_str() {
@@ -117,8 +189,8 @@ impl Client {
                                 Err(_) => s.garbage.push(line),
                             }
                         }
-                        Ok(None) => break "master-pc closed the link".to_string(),
-                        Err(e) => break format!("the link failed: {e}"),
+                        Some(Err(why)) => break why,
+                        None => break "the link ended".to_string(),
                     }
                     tx.send_modify(|n| *n += 1);
                 };
@@ -127,7 +199,7 @@ impl Client {
             })
         };
         Ok(Hello::Welcome(Client {
-            writer: tokio::sync::Mutex::new(wr),
+            writer: tokio::sync::Mutex::new(writer),
             seen,
             changes,
             next_id: std::sync::atomic::AtomicU64::new(1),
@@ -145,9 +217,17 @@ impl Client {
 
     /// Sends one line as it is (a newline is added).
     pub async fn send_line(&self, line: &str) -> anyhow::Result<()> {
-        let mut w = self.writer.lock().await;
-        w.write_all(line.as_bytes()).await?;
-        w.write_all(b"\n").await?;
+        use futures::SinkExt;
+        match &mut *self.writer.lock().await {
+            Writer::Tcp(w) => {
+                w.write_all(line.as_bytes()).await?;
+                w.write_all(b"\n").await?;
+            }
+            Writer::Ws(w) => {
+                w.send(tokio_tungstenite::tungstenite::Message::Text(line.into()))
+                    .await?;
+            }
+        }
         Ok(())
     }
 

@@ -1,5 +1,6 @@
 //! `modarm scenario run PATH…`: scripted end-to-end scenarios against a system
-//! the runner starts itself (the four services on free ports and a private bus).
+//! the runner starts itself (the four services on free ports and a private
+//! bus), or with `--target URL` against a running stack through its console.
 //!
 //! Each scenario gets a fresh system; the results go to a table on stdout and,
 //! when asked, to JSON and JUnit XML files.
@@ -52,6 +53,19 @@ pub struct RunArgs {
     /// Folder for the services' logs (one file per scenario).
     #[arg(long, default_value = "target/scenarios")]
     logs: PathBuf,
+    /// Run against a running stack through its console (e.g. the compose
+    /// stack's `http://127.0.0.1:8080`) instead of starting one: requests go
+    /// over the console's WebSocket, drive-sim calls through its proxy; steps
+    /// that need the processes (kill, restart, proxy, bytes, modbus,
+    /// can_frames) fail with the reason.
+    #[arg(long)]
+    target: Option<String>,
+    /// The console user for `--target` (an operator or admin).
+    #[arg(long, default_value = "admin")]
+    user: String,
+    /// Its password.
+    #[arg(long, env = "MODARM_ADMIN_PASSWORD", hide_env_values = true)]
+    password: Option<String>,
 }
 
 /// The result of one scenario.
@@ -129,6 +143,17 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
         eprintln!("scenario: {} ({})", s.name, s.path);
         let t0 = std::time::Instant::now();
         let (result, figures) = runtime.block_on(async {
+            if let Some(base) = &a.target {
+                let console = run::Console {
+                    base: base.trim_end_matches('/').to_string(),
+                    user: a.user.clone(),
+                    password: a.password.clone().unwrap_or_default(),
+                    cookie: None,
+                };
+                let mut runner = Runner::new(run::Target::Console(console));
+                let r = run_one(&mut runner, s).await;
+                return (r, std::mem::take(&mut runner.figures));
+            }
             // A port taken by someone else between choosing and binding it is
             // the one start-up failure worth a second try.
             let mut started = stack::Stack::start(&s.system, &log, n as u16 + 1).await;
@@ -143,16 +168,8 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
                 Ok(st) => st,
                 Err(e) => return (Err(e.context("the system did not start")), Vec::new()),
             };
-            let mut runner = Runner::new(&mut stack);
-            let r = match tokio::time::timeout(Duration::from_secs_f64(s.timeout_s), runner.run(s))
-                .await
-            {
-                Ok(r) => r,
-                Err(_) => Err(anyhow::anyhow!(
-                    "the scenario ran past its timeout_s = {} s",
-                    s.timeout_s
-                )),
-            };
+            let mut runner = Runner::new(run::Target::Local(&mut stack));
+            let r = run_one(&mut runner, s).await;
             let figures = std::mem::take(&mut runner.figures);
             drop(runner);
             tokio::task::block_in_place(|| drop(stack));
@@ -194,6 +211,16 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
         bail!("{failed} of {} scenarios failed", outcomes.len());
     }
     Ok(())
+}
+
+async fn run_one(runner: &mut Runner<'_>, s: &file::Scenario) -> anyhow::Result<()> {
+    match tokio::time::timeout(Duration::from_secs_f64(s.timeout_s), runner.run(s)).await {
+        Ok(r) => r,
+        Err(_) => Err(anyhow::anyhow!(
+            "the scenario ran past its timeout_s = {} s",
+            s.timeout_s
+        )),
+    }
 }
 
 fn figure_text(f: &Figure) -> String {

@@ -34,9 +34,30 @@ impl Figure {
     }
 }
 
+/// What a scenario runs against.
+pub enum Target<'a> {
+    /// A system the runner started: every step is available.
+    Local(&'a mut Stack),
+    /// A running stack reached only through its console (e.g. under compose):
+    /// requests over the console's WebSocket, drive-sim through its proxy.
+    Console(Console),
+}
+
+/// A console to log in to.
+pub struct Console {
+    /// Its base URL, e.g. `http://127.0.0.1:8080`.
+    pub base: String,
+    /// The user (an operator or admin).
+    pub user: String,
+    /// Its password.
+    pub password: String,
+    /// The session cookie, once logged in.
+    pub cookie: Option<String>,
+}
+
 /// The state of one run.
 pub struct Runner<'a> {
-    stack: &'a mut Stack,
+    target: Target<'a>,
     clients: HashMap<String, Client>,
     /// Figures measured so far.
     pub figures: Vec<Figure>,
@@ -52,10 +73,10 @@ const STOPS: [&str; 3] = ["fault", "protective_stop", "emergency_stop"];
 const DEFAULT_RESPONSE_TIMEOUT: Duration = Duration::from_secs(30);
 
 impl<'a> Runner<'a> {
-    /// A runner on `stack`.
-    pub fn new(stack: &'a mut Stack) -> Self {
+    /// A runner on `target`.
+    pub fn new(target: Target<'a>) -> Self {
         Runner {
-            stack,
+            target,
             clients: HashMap::new(),
             figures: Vec::new(),
             agent: ureq::Agent::config_builder()
@@ -87,6 +108,33 @@ impl<'a> Runner<'a> {
             if up.is_none() {
                 bail!("master-pc did not reach motion-ctrl within 20 s of the start");
             }
+            if matches!(self.target, Target::Console(_)) {
+                // A running stack is not fresh: bring the arm to disabled as an
+                // operator would (each of these is refused harmlessly when it
+                // does not apply), so every scenario starts from the same state.
+                let c = self.client("op")?;
+                for op in ["stop", "estop_release", "reset", "disable"] {
+                    let id = c.next_id();
+                    c.send_request(id, op, &json!({})).await?;
+                    let _ = c.response(id, Duration::from_secs(10)).await;
+                }
+                let disabled = c
+                    .until(Duration::from_secs(15), |s| {
+                        s.telemetry
+                            .as_ref()
+                            .filter(|t| t["state"] == "disabled")
+                            .map(|_| ())
+                    })
+                    .await;
+                if disabled.is_none() {
+                    let t = c.with(|s| s.telemetry.clone()).unwrap_or_default();
+                    bail!(
+                        "the running stack did not come to disabled before the scenario: {} {}",
+                        t["state"],
+                        t["faults"]
+                    );
+                }
+            }
         }
         for (i, step) in s.steps.iter().enumerate() {
             self.step(step)
@@ -103,14 +151,89 @@ impl<'a> Runner<'a> {
         client_id: Option<&str>,
         token: Option<&str>,
     ) -> anyhow::Result<Result<&Client, Value>> {
-        let addr = self.stack.addrs.master.clone();
-        match Client::connect(&addr, token.unwrap_or(TOKEN), role, client_id).await? {
+        let hello = match &self.target {
+            Target::Local(s) => {
+                let addr = s.addrs.master.clone();
+                Client::connect(&addr, token.unwrap_or(TOKEN), role, client_id).await?
+            }
+            Target::Console(_) => {
+                if role != "operator" || client_id.is_some() || token.is_some() {
+                    bail!("through a console a link is a logged-in browser: role, client_id and token are for master-pc's own link; run without --target");
+                }
+                let (base, cookie) = self.console_cookie()?;
+                Client::connect_console(&base, &cookie).await?
+            }
+        };
+        match hello {
             Hello::Welcome(c) => {
                 self.clients.insert(name.to_string(), c);
                 Ok(Ok(&self.clients[name]))
             }
             Hello::Refused(e) => Ok(Err(e)),
         }
+    }
+
+    fn stack(&mut self) -> anyhow::Result<&mut Stack> {
+        match &mut self.target {
+            Target::Local(s) => Ok(s),
+            Target::Console(c) => bail!(
+                "this step needs a system the runner starts itself (processes, proxies, \
+                 ports); {} is reached only through its console: run without --target",
+                c.base
+            ),
+        }
+    }
+
+    /// drive-sim's URL for `path` (`/api/…`), and the cookie the call needs.
+    fn sim_url(&self, path: &str) -> (String, Option<String>) {
+        match &self.target {
+            Target::Local(s) => (format!("{}{path}", s.addrs.sim), None),
+            Target::Console(c) => (
+                format!(
+                    "{}/api/sim{}",
+                    c.base.trim_end_matches('/'),
+                    path.strip_prefix("/api").unwrap_or(path)
+                ),
+                c.cookie.clone(),
+            ),
+        }
+    }
+
+    /// Logs in to the console once; the session cookie.
+    fn console_cookie(&mut self) -> anyhow::Result<(String, String)> {
+        let Target::Console(c) = &mut self.target else {
+            bail!("not a console target");
+        };
+        if let Some(cookie) = &c.cookie {
+            return Ok((c.base.clone(), cookie.clone()));
+        }
+        let url = format!("{}/api/login", c.base.trim_end_matches('/'));
+        let body = json!({"user": c.user, "password": c.password}).to_string();
+        let r = tokio::task::block_in_place(|| {
+            self.agent
+                .post(&url)
+                .header("content-type", "application/json")
+                .send(body)
+        })
+        .with_context(|| format!("POST {url} failed"))?;
+        if r.status() != 200 {
+            bail!(
+                "the console refused the login of {} ({}): give the right --user and --password (or MODARM_ADMIN_PASSWORD)",
+                c.user,
+                r.status()
+            );
+        }
+        let cookie = r
+            .headers()
+            .get_all("set-cookie")
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .find(|v| v.starts_with("modarm_session="))
+            .and_then(|v| v.split(';').next())
+            .ok_or_else(|| anyhow!("the console's login set no modarm_session cookie"))?
+            .to_string();
+        c.cookie = Some(cookie.clone());
+        Ok((c.base.clone(), cookie))
     }
 
     fn client(&self, name: &str) -> anyhow::Result<&Client> {
@@ -297,24 +420,21 @@ impl<'a> Runner<'a> {
                 body,
                 expect_status,
             } => {
-                let (status, text) = self.http(
-                    method,
-                    &format!("{}{path}", self.stack.addrs.sim),
-                    body.as_ref(),
-                )?;
+                let (url, cookie) = self.sim_url(path);
+                let (status, text) = self.http(method, &url, body.as_ref(), cookie.as_deref())?;
                 if status != *expect_status {
                     bail!("drive-sim answered {status} (expected {expect_status}): {text:.300}");
                 }
                 Ok(())
             }
-            Step::Kill { tier, signal } => self.stack.kill(*tier, signal).await,
-            Step::Restart { tier } => self.stack.restart(*tier).await,
+            Step::Kill { tier, signal } => self.stack()?.kill(*tier, signal).await,
+            Step::Restart { tier } => self.stack()?.restart(*tier).await,
             Step::Proxy {
                 link,
                 mode,
                 delay_ms,
             } => self
-                .stack
+                .stack()?
                 .proxy(*link, *mode, Duration::from_millis(delay_ms.unwrap_or(0))),
             Step::Connect {
                 client,
@@ -368,7 +488,7 @@ impl<'a> Runner<'a> {
                 random,
                 seed,
             } => {
-                let addr = self.stack.addrs.socket(*port);
+                let addr = self.stack()?.addrs.socket(*port);
                 let bytes = match (text, random) {
                     (Some(t), _) => t.as_bytes().to_vec(),
                     (None, Some(n)) => random_bytes(*n, seed.unwrap_or(1)),
@@ -391,7 +511,7 @@ impl<'a> Runner<'a> {
                 expect_exception,
             } => {
                 modbus(
-                    &self.stack.addrs.modbus,
+                    &self.stack()?.addrs.modbus.clone(),
                     *function,
                     *address,
                     *count,
@@ -401,10 +521,20 @@ impl<'a> Runner<'a> {
                 .await
             }
             Step::CanFrames { count, seed } => {
-                can_frames(&self.stack.addrs.can, *count, *seed).await
+                let bus = self.stack()?.addrs.can.clone();
+                can_frames(&bus, *count, *seed).await
             }
             Step::Healthy {} => {
-                for (name, url) in self.stack.health_urls() {
+                let urls = match &self.target {
+                    Target::Local(s) => s.health_urls(),
+                    Target::Console(c) => {
+                        vec![(
+                            "upper-hmi",
+                            format!("{}/healthz", c.base.trim_end_matches('/')),
+                        )]
+                    }
+                };
+                for (name, url) in urls {
                     tokio::task::block_in_place(|| {
                         crate::health::probe(&url, Duration::from_secs(3))
                     })
@@ -458,17 +588,25 @@ impl<'a> Runner<'a> {
         }
     }
 
-    fn http(&self, method: &str, url: &str, body: Option<&Value>) -> anyhow::Result<(u16, String)> {
+    fn http(
+        &self,
+        method: &str,
+        url: &str,
+        body: Option<&Value>,
+        cookie: Option<&str>,
+    ) -> anyhow::Result<(u16, String)> {
+        let cookie = cookie.unwrap_or("");
         tokio::task::block_in_place(|| {
             let mut r = match (method, body) {
-                ("GET", _) => self.agent.get(url).call(),
-                ("DELETE", _) => self.agent.delete(url).call(),
+                ("GET", _) => self.agent.get(url).header("cookie", cookie).call(),
+                ("DELETE", _) => self.agent.delete(url).header("cookie", cookie).call(),
                 (_, Some(b)) => self
                     .agent
                     .post(url)
+                    .header("cookie", cookie)
                     .header("content-type", "application/json")
                     .send(b.to_string()),
-                (_, None) => self.agent.post(url).send_empty(),
+                (_, None) => self.agent.post(url).header("cookie", cookie).send_empty(),
             }
             .with_context(|| format!("{method} {url} failed"))?;
             let status = r.status().as_u16();
@@ -617,8 +755,10 @@ impl<'a> Runner<'a> {
     /// Why the plant checks of `cond` do not hold, or None when they do.
     async fn unmet_plant(&self, cond: &Condition) -> anyhow::Result<Option<String>> {
         if !cond.plant.is_empty() {
-            let (status, text) =
-                self.http("GET", &format!("{}/api/state", self.stack.addrs.sim), None)?;
+            let (status, text) = {
+                let (url, cookie) = self.sim_url("/api/state");
+                self.http("GET", &url, None, cookie.as_deref())?
+            };
             if status != 200 {
                 return Ok(Some(format!("drive-sim's state answered {status}")));
             }
