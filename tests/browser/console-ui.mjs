@@ -113,6 +113,8 @@ try {
   }, true);
 
   await step('3D view loads the arm', async () => {
+    // Software WebGL beside the control system on two cores: ten frames a second is enough here.
+    await page.selectOption('#view-fps', '10');
     await page.waitForFunction(() => window.modarmView && window.modarmView.jointValues().length === 6, null, { timeout: 20000 });
   });
 

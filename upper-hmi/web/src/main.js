@@ -1095,6 +1095,14 @@ function wire() {
   on('btn-ik-preview', 'click', ikPreview);
   on('view-ghost', 'change', () => view.setGhost($('view-ghost').checked ? app.ghostTarget : null));
   on('btn-view-reset', 'click', () => view.resetView());
+  // The 3D frame cap is this browser's choice, kept across visits.
+  const fps = localStorage.getItem('modarm.viewFps');
+  if (fps && [...$('view-fps').options].some((o) => o.value === fps)) $('view-fps').value = fps;
+  view.setMaxFps(Number($('view-fps').value));
+  on('view-fps', 'change', () => {
+    localStorage.setItem('modarm.viewFps', $('view-fps').value);
+    view.setMaxFps(Number($('view-fps').value));
+  });
   on('btn-teach', 'click', teach);
   on('btn-program-new', 'click', () => { app.waypoints = []; renderWaypoints(); });
   on('btn-program-save', 'click', saveProgram);

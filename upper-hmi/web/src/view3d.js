@@ -9,7 +9,6 @@ import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import URDFLoader from 'urdf-loader';
 
-const FRAME_MS = 1000 / 30;
 
 /** Builds a stick model of a parsed URDF robot: tubes for links, cylinders for joints. */
 function dress(robot, material, jointMaterial) {
@@ -63,6 +62,8 @@ export class ArmView {
     this.jointNames = [];
     this.dirty = true;
     this.lastFrame = 0;
+    /** Most frames a second the view draws (the operator's choice, see setMaxFps). */
+    this.frameMs = 1000 / 30;
     /** Frames drawn so far. */
     this.frames = 0;
     this.obstacles = new THREE.Group();
@@ -97,13 +98,19 @@ export class ArmView {
     this.resize();
     const tick = (t) => {
       requestAnimationFrame(tick);
-      if (!this.dirty || t - this.lastFrame < FRAME_MS || !this.renderer) return;
+      if (!this.dirty || t - this.lastFrame < this.frameMs || !this.renderer) return;
       this.lastFrame = t;
       this.dirty = false;
       this.frames++;
       this.renderer.render(this.scene, this.camera);
     };
     requestAnimationFrame(tick);
+  }
+
+  /** Caps the frame rate: a software-rendered browser beside the control system wants few. */
+  setMaxFps(fps) {
+    this.frameMs = 1000 / Math.max(1, fps);
+    this.dirty = true;
   }
 
   resetView() {
