@@ -641,11 +641,13 @@ impl<'a> Runner<'a> {
             let why = match c.with(|s| s.telemetry.clone()) {
                 Some(t) => match self.unmet(&t, c, cond).await? {
                     None => return Ok(()),
-                    // A stop that the condition does not ask for, entered during
-                    // the wait, ends it at once.
+                    // A stop entered during the wait that the condition does not
+                    // ask for (by state, fault or event) ends it at once.
                     Some(why)
                         if STOPS.contains(&t["state"].as_str().unwrap_or(""))
                             && cond.state.as_deref() != t["state"].as_str()
+                            && cond.fault.is_none()
+                            && cond.event.is_none()
                             && initial.as_ref() != Some(&t["state"]) =>
                     {
                         bail!("the arm stopped: {why}");
