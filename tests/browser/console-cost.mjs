@@ -1,13 +1,13 @@
 // Measures what the console page costs Chromium (headless, software WebGL) against a running
 // `modarm up`: 20 s with the arm still and telemetry live, then three MoveJ.
-// Usage: node tests/browser/console-cost.mjs CONSOLE_URL ADMIN_PASSWORD
+// Usage: node tests/browser/console-cost.mjs CONSOLE_URL ADMIN_PASSWORD [FRAMES_PER_S]
 // Reads the Chromium processes' CPU time from /proc (Linux only). Prints figures, asserts nothing.
 import { chromium } from 'playwright-core';
 import { execSync } from 'node:child_process';
 
-const [url, password] = process.argv.slice(2);
+const [url, password, fps] = process.argv.slice(2);
 if (!url || !password) {
-  console.error('usage: node console-cost.mjs CONSOLE_URL ADMIN_PASSWORD');
+  console.error('usage: node console-cost.mjs CONSOLE_URL ADMIN_PASSWORD [FRAMES_PER_S]');
   process.exit(2);
 }
 const base = url.replace(/\/$/, '');
@@ -29,6 +29,7 @@ await page.fill('#login-user', 'admin');
 await page.fill('#login-password', password);
 await page.click('#btn-login');
 await page.waitForFunction(() => document.querySelector('#telemetry-seq')?.textContent.startsWith('#'), null, { timeout: 30000 });
+if (fps) await page.selectOption('#view-fps', fps);
 await page.waitForTimeout(3000);
 
 const [c0, s0, f0] = [cpu(), await seq(), await frames()];
