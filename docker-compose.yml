@@ -107,13 +107,11 @@ services:
       # Users, programs and the audit log (SQLite).
       MODARM_HMI_DATA: /data
       RUST_LOG: ${RUST_LOG:-info}
-    # The image is FROM scratch and runs as 65534 with nothing writable, so the
-    # console's data directory is mounted here owned by that user. It is a
-    # tmpfs: it survives nothing but the process, which logs everybody out and
-    # recreates `admin` from MODARM_ADMIN_PASSWORD. A persistent named volume
-    # needs /data owned by 65534 in the image (docs/deployment.md).
-    tmpfs:
-      - /data:uid=65534,gid=65534,mode=0700,size=64m
+    # The console's users, programs and audit log (SQLite) persist in a named
+    # volume; the image has /data owned by the services' user (65534), which a
+    # new volume takes over. `docker compose down -v` removes it.
+    volumes:
+      - hmi-data:/data
     networks: [hmi, sim]
     ports:
       # Loopback only by default. The console logs operators in, but it speaks
@@ -149,3 +147,7 @@ networks:
   # drive-sim's control API, for the console's simulator panel only.
   sim:
     internal: true
+
+volumes:
+  # The console's SQLite database (users, programs, audit log).
+  hmi-data: {}

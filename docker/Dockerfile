@@ -5,6 +5,9 @@
 ARG RUST_IMAGE=rust:1.89-bookworm
 
 FROM ${RUST_IMAGE} AS build
+# The console's browser app is built with npm by upper-hmi's build script.
+RUN apt-get update && apt-get install -y --no-install-recommends nodejs npm \
+ && rm -rf /var/lib/apt/lists/* && mkdir /data-empty
 WORKDIR /src
 COPY . .
 # Static glibc: the binary needs no libraries, so the runtime image can be
@@ -18,7 +21,10 @@ RUN host="$(rustc -vV | sed -n 's/^host: //p')" \
 
 FROM scratch
 COPY --from=build /modarm /modarm
-# No root: nothing in the image is writable and the services need no privilege
+# The console's data directory, owned by the user the services run as, so
+# that a named volume mounted there starts out writable for it.
+COPY --from=build --chown=65534:65534 /data-empty /data
+# No root: nothing in the image but /data is writable and the services need no privilege
 # (Docker lets unprivileged processes bind ports below 1024 in a container).
 USER 65534:65534
 EXPOSE 8080 7100 7101 502 7201 7300 47000/udp
