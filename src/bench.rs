@@ -450,14 +450,19 @@ async fn system_rows(
     let d = |a: &str, b: &str, name: &str| {
         metric(b, name).unwrap_or(f64::NAN) - metric(a, name).unwrap_or(f64::NAN)
     };
-    let us = |t: &str, name: &str| metric(t, name).unwrap_or(f64::NAN) * 1e6;
+    // motion-ctrl's histogram ends at 5 ms: a quantile past it reads NaN there.
+    let us = |t: &str, name: &str| match metric(t, name) {
+        Some(v) if v.is_finite() => format!("{:.0}", v * 1e6),
+        Some(_) => "> 5000".to_string(),
+        None => "n/a".to_string(),
+    };
     let cycles = d(&m0, &m1, "modarm_motion_ctrl_cycles_total");
     row(
         rows,
         "bus cycle 2 ms",
         "period jitter p50 / p99 / p99.9 since start",
         format!(
-            "{:.0} / {:.0} / {:.0} µs",
+            "{} / {} / {} µs",
             us(&m1, "modarm_motion_ctrl_period_jitter_p50_seconds"),
             us(&m1, "modarm_motion_ctrl_period_jitter_p99_seconds"),
             us(&m1, "modarm_motion_ctrl_period_jitter_p999_seconds")

@@ -41,7 +41,10 @@ fn the_quick_bench_measures_every_figure() {
             .lines()
             .find(|l| l.contains(figure))
             .unwrap_or_else(|| panic!("no {figure:?} row:\n{stdout}"));
-        assert!(!line.contains("NaN"), "{figure} has no value: {line}");
+        assert!(
+            !line.contains("NaN") && !line.contains("n/a"),
+            "{figure} has no value: {line}"
+        );
     }
     println!("{stdout}");
 }
