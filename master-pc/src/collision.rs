@@ -21,19 +21,51 @@ pub const MIN_THRESHOLD_NM: f64 = 2.0;
 pub const FILTER_S: f64 = 0.025;
 /// Updates in a row over the threshold that make a collision.
 pub const CONFIRM_UPDATES: u8 = 2;
-/// Updates after a disturbed sample before a crossing counts (8 ms).
+/// Updates after a bridge over stale samples before a crossing counts (8 ms).
 const SETTLE_UPDATES: u8 = 4;
-/// Samples in a row at most left out as displaced in time: on a third the
-/// observer restarts from it, so nothing is hidden for long.
-const MAX_SKIPPED: u8 = 2;
+/// Stale samples in a row at most bridged (their interval added to the
+/// next): on more the observer starts afresh from the next sample, holding
+/// its estimate.
+const MAX_SKIPPED: u8 = 10;
+/// Feedback time without a sample taken in after which the estimate is
+/// unreliable, s: the observer says so rather than guess.
+pub const UNRELIABLE_S: f64 = 0.2;
+/// Encoder quantum of the drives (19 bits a turn), rad: a joint that moves
+/// faster than a few of these a cycle cannot read the same position twice.
+const QUANTUM_RAD: f64 = std::f64::consts::TAU / 524_288.0;
 /// Position deviation from the last velocity always accepted, rad (about
 /// eight counts of a 19-bit encoder: the drives' tracking ripple).
 const DISPLACED_FLOOR_RAD: f64 = 1.0e-4;
 /// Share of a cycle's travel a sample may be off before it is taken as
 /// sampled at another time.
 const DISPLACED_FRACTION: f64 = 0.1;
-/// Acceleration always accepted between two samples, rad/s².
-const DISPLACED_ACCEL: f64 = 100.0;
+/// Acceleration accepted between two samples when every moving joint is
+/// off the same way, rad/s² (the planner's peak is about 10 rad/s²).
+const DISPLACED_ACCEL: f64 = 25.0;
+/// Acceleration always accepted between two samples, rad/s² (a hard
+/// contact decelerates less).
+const DISPLACED_ACCEL_FAR: f64 = 100.0;
+
+/// What an update found wrong.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Verdict {
+    /// A joint's external torque is over its threshold.
+    Collision(Collision),
+    /// No sample could be taken in for [`UNRELIABLE_S`]: the estimate says
+    /// nothing about a collision any more.
+    Unreliable(Unreliable),
+}
+
+/// Why the estimate became unreliable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unreliable {
+    /// Joint feedback stayed stale (lost TPDOs): the joint moves but its
+    /// readings do not change. The joint index, from 0.
+    Stale(u8),
+    /// The feedback's samples do not match their bus cycles (a stalled
+    /// service along the chain).
+    Displaced,
+}
 
 /// A detected collision.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,6 +190,9 @@ pub struct CollisionDetector {
     samples: u8,
     /// Velocity of the last update taken in, rad/s.
     v_prev: [f64; MAX_JOINTS],
+    /// Last velocity known, kept across restarts: whether a joint moves, to
+    /// tell a stale reading from a standing joint.
+    v_known: [f64; MAX_JOINTS],
     /// Halfway between the last two positions taken in, rad.
     q_mid_prev: [f64; MAX_JOINTS],
     /// Torques of the last update taken in, N·m.
@@ -170,6 +205,15 @@ pub struct CollisionDetector {
     displaced_total: u64,
     /// Restarts because the feedback lost its time base.
     restarts: u64,
+    /// Stale samples (a moving joint's readings repeated) left out.
+    stale_total: u64,
+    /// Feedback time since the last sample taken in, s.
+    unreliable_s: f64,
+    /// What kept the last samples out.
+    unreliable_why: Unreliable,
+    /// The next start keeps the estimate (a restart after a gap in the time
+    /// base), rather than starting it from zero.
+    keep: bool,
     /// The readings of the last call, taken in or not.
     q_seen: [f64; MAX_JOINTS],
     tau_seen: [f64; MAX_JOINTS],
@@ -193,12 +237,17 @@ impl CollisionDetector {
             integral: [0.0; MAX_JOINTS],
             samples: 0,
             v_prev: [0.0; MAX_JOINTS],
+            v_known: [0.0; MAX_JOINTS],
             q_mid_prev: [0.0; MAX_JOINTS],
             tau_prev: [0.0; MAX_JOINTS],
             pending_dt: 0.0,
             skipped: 0,
             displaced_total: 0,
             restarts: 0,
+            stale_total: 0,
+            unreliable_s: 0.0,
+            unreliable_why: Unreliable::Displaced,
+            keep: false,
             q_seen: [f64::NAN; MAX_JOINTS],
             tau_seen: [f64::NAN; MAX_JOINTS],
             over: [0; MAX_JOINTS],
@@ -231,6 +280,9 @@ impl CollisionDetector {
     /// or a gap in the feedback).
     pub fn reset(&mut self) {
         self.samples = 0;
+        self.v_known = [0.0; MAX_JOINTS];
+        self.keep = false;
+        self.unreliable_s = 0.0;
         self.over = [0; MAX_JOINTS];
         self.residual = [0.0; MAX_JOINTS];
         self.tau_ext = [0.0; MAX_JOINTS];
@@ -256,46 +308,64 @@ impl CollisionDetector {
     /// the residual r = K·(∫(τ − β − r) dt − (p − p₀)) is τ less the torque
     /// the motion explains, through a first-order low pass of rate K; it
     /// needs the velocity but no acceleration.
-    pub fn update(&mut self, a: &Assembly, q: &[f64], tau: &[f64], dt: f64) -> Option<Collision> {
+    pub fn update(&mut self, a: &Assembly, q: &[f64], tau: &[f64], dt: f64) -> Option<Verdict> {
         let n = a.dof();
-        if self.samples == 0 {
+        let fresh_start = self.samples == 0;
+        if fresh_start {
             self.q_prev[..n].copy_from_slice(&q[..n]);
             self.q_mid_prev[..n].copy_from_slice(&q[..n]);
             self.v_prev = [0.0; MAX_JOINTS];
             self.pending_dt = 0.0;
             self.skipped = 0;
         }
+        let step_dt = dt;
         let dt = dt + self.pending_dt;
-        let repeated = q[..n] == self.q_seen[..n] && tau[..n] == self.tau_seen[..n];
+        // A joint whose position and torque repeat to the bit while it moves
+        // by several encoder counts a cycle: its TPDO of this cycle was lost
+        // and motion-ctrl shows the last one again (noise never repeats a
+        // torque while the joint moves). Its sample is of another instant.
+        let stale = (0..n).find(|&j| {
+            q[j] == self.q_seen[j]
+                && tau[j] == self.tau_seen[j]
+                && self.v_known[j].abs() * step_dt > 3.0 * QUANTUM_RAD
+        });
         self.q_seen[..n].copy_from_slice(&q[..n]);
         self.tau_seen[..n].copy_from_slice(&tau[..n]);
-        if self.samples >= 2 && repeated && self.skipped < MAX_SKIPPED {
-            // The very same readings again: motion-ctrl published its cycle
-            // before any drive's TPDO of it came (noise alone never repeats
-            // every torque); the next block brings the sample.
-            self.skipped += 1;
-            self.pending_dt = dt;
-            self.settle = SETTLE_UPDATES;
-            return None;
-        }
-        if self.samples >= 2 && self.displaced(&q[..n], dt) {
-            self.displaced_total += 1;
-            if self.skipped < MAX_SKIPPED {
-                // Not taken in: the next sample covers this interval too.
-                self.skipped += 1;
-                self.pending_dt = dt;
+        if let Some(j) = stale.filter(|_| !fresh_start) {
+            // Not taken in; the next fresh sample covers this interval too
+            // (the bus cycles still give its time). The estimate holds.
+            self.stale_total += 1;
+            self.unreliable_why = Unreliable::Stale(j as u8);
+            self.skipped = self.skipped.saturating_add(1);
+            if self.skipped >= 2 {
+                // A bridge over several cycles carries a little error of
+                // its own for a few updates.
                 self.settle = SETTLE_UPDATES;
-                return None;
             }
-            // The feedback has lost its time base (a stall of a service
-            // along the chain): start afresh from this sample. A push that
-            // goes on is seen again within a few time constants.
+            self.pending_dt = dt;
+            return self.unreliable(step_dt);
+        }
+        let displaced = self.samples >= 2 && self.displaced(&q[..n], dt);
+        if displaced || self.skipped > MAX_SKIPPED {
+            // Sampled at another instant than its bus cycles say (a service
+            // along the chain stalled), or after too many stale samples to
+            // bridge: nothing is differentiated across the interval to the
+            // last sample. The observer starts afresh from this sample and
+            // keeps its estimate; a push that goes on goes on counting.
+            if displaced {
+                self.displaced_total += 1;
+                self.unreliable_why = Unreliable::Displaced;
+            }
+            // Nothing is differentiated across the gap, so the estimate
+            // carries none of its error: no settling after it.
             self.restarts += 1;
-            self.reset();
-            self.settle = SETTLE_UPDATES;
+            self.restart_keeping();
             self.q_prev[..n].copy_from_slice(&q[..n]);
             self.q_mid_prev[..n].copy_from_slice(&q[..n]);
+            self.tau_prev[..n].copy_from_slice(&tau[..n]);
             self.v_prev = [0.0; MAX_JOINTS];
+            self.samples = 1;
+            return self.unreliable(step_dt);
         }
         self.skipped = 0;
         self.pending_dt = 0.0;
@@ -333,15 +403,34 @@ impl CollisionDetector {
         self.q_mid_prev = q_mid;
         self.tau_prev[..n].copy_from_slice(&tau[..n]);
         self.v_prev = dq;
+        if self.samples >= 1 {
+            self.v_known = dq;
+        }
         if self.samples < 2 {
             self.p0 = p;
-            self.integral = [0.0; MAX_JOINTS];
-            self.residual = [0.0; MAX_JOINTS];
-            self.tau_ext = [0.0; MAX_JOINTS];
-            self.over = [0; MAX_JOINTS];
+            if self.keep {
+                // r = K·(∫ − (p − p₀)) with p = p₀: the integral carries r on.
+                for j in 0..n {
+                    self.integral[j] = self.residual[j] * FILTER_S;
+                }
+            } else {
+                self.integral = [0.0; MAX_JOINTS];
+                self.residual = [0.0; MAX_JOINTS];
+                self.tau_ext = [0.0; MAX_JOINTS];
+                self.over = [0; MAX_JOINTS];
+            }
             self.samples += 1;
+            if self.samples < 2 {
+                // One position: no velocity yet.
+                return self.unreliable(step_dt);
+            }
+            if self.keep {
+                return self.unreliable(step_dt);
+            }
             return None;
         }
+        self.keep = false;
+        self.unreliable_s = 0.0;
         let k = 1.0 / FILTER_S;
         let mut hit = None;
         let settling = self.settle > 0;
@@ -376,14 +465,35 @@ impl CollisionDetector {
                 1
             };
             if hit.is_none() && self.over[j] >= CONFIRM_UPDATES {
-                hit = Some(Collision {
+                hit = Some(Verdict::Collision(Collision {
                     joint: j,
                     torque: self.tau_ext[j],
                     threshold: self.thresholds[j],
-                });
+                }));
             }
         }
         hit
+    }
+
+    /// Starts the observer afresh from the next sample taken in, keeping
+    /// the estimate and the over-threshold counts.
+    fn restart_keeping(&mut self) {
+        self.keep = self.samples >= 2 || self.keep;
+        self.samples = 0;
+        self.pending_dt = 0.0;
+        self.skipped = 0;
+    }
+
+    /// Counts `dt` of feedback without a sample taken in; past
+    /// [`UNRELIABLE_S`] the estimate is unreliable.
+    fn unreliable(&mut self, dt: f64) -> Option<Verdict> {
+        self.unreliable_s += dt;
+        (self.unreliable_s > UNRELIABLE_S).then_some(Verdict::Unreliable(self.unreliable_why))
+    }
+
+    /// Stale samples (a moving joint's readings repeated) left out, since the start.
+    pub fn stale_samples(&self) -> u64 {
+        self.stale_total
     }
 
     /// Whether positions `q`, `dt` after the last ones taken in, were
@@ -395,16 +505,43 @@ impl CollisionDetector {
     /// story then; an arm that is really pushed departs from its velocity by
     /// far less than a fraction of a cycle's travel within one cycle.
     fn displaced(&self, q: &[f64], dt: f64) -> bool {
-        q.iter()
+        // Far off what any motion of the arm can do: displaced whatever the joints say.
+        let far = q
+            .iter()
             .zip(&self.q_prev)
             .zip(&self.v_prev)
             .any(|((now, before), v)| {
                 let predicted = before + v * dt;
                 let allowed = DISPLACED_FLOOR_RAD
                     + DISPLACED_FRACTION * v.abs() * dt
-                    + 0.5 * DISPLACED_ACCEL * dt * dt;
+                    + 0.5 * DISPLACED_ACCEL_FAR * dt * dt;
                 (now - predicted).abs() > allowed
-            })
+            });
+        if far {
+            return true;
+        }
+        // Off by the same share of their travel, the same way, on every
+        // joint that moves: the block was sampled at another instant. A push
+        // moves the joints along the force, not all along their own motion.
+        let mut moving = 0;
+        let mut early = 0;
+        let mut late = 0;
+        for ((now, before), v) in q.iter().zip(&self.q_prev).zip(&self.v_prev) {
+            let travel = v * dt;
+            if travel.abs() < 20.0 * QUANTUM_RAD {
+                continue;
+            }
+            moving += 1;
+            let share = (now - before - travel) / travel;
+            let allowed = DISPLACED_FRACTION
+                + (DISPLACED_FLOOR_RAD + 0.5 * DISPLACED_ACCEL * dt * dt) / travel.abs();
+            if share > allowed {
+                late += 1;
+            } else if share < -allowed {
+                early += 1;
+            }
+        }
+        moving > 0 && (late == moving || early == moving)
     }
 
     /// Feedback samples found displaced in time, since the start.
@@ -502,8 +639,10 @@ mod tests {
                     tau[j] -= push[j];
                 }
             }
-            if let Some(c) = d.update(&a, &q, &tau, DT) {
-                return (Some((k, c)), worst);
+            match d.update(&a, &q, &tau, DT) {
+                Some(Verdict::Collision(c)) => return (Some((k, c)), worst),
+                Some(v) => panic!("cycle {k}: {v:?}"),
+                None => {}
             }
             if k > 10 && k < from {
                 worst = worst.max(d.tau_ext()[..6].iter().fold(0.0, |m, v| m.max(v.abs())));
@@ -579,5 +718,103 @@ mod tests {
         assert!(d.tau_ext()[0].abs() > 15.0);
         d.reset();
         assert_eq!(d.tau_ext()[0], 0.0);
+    }
+
+    /// The torques the discs read on the smooth path of [`run`] at time `t`.
+    fn sample(a: &Assembly, t: f64) -> ([f64; 6], [f64; 6]) {
+        let mut q = [0.0; 6];
+        let mut dq = [0.0; 6];
+        let mut ddq = [0.0; 6];
+        for j in 0..6 {
+            let w = 2.0 + j as f64 * 0.3;
+            q[j] = Q[j] + 0.3 * (w * t).sin();
+            dq[j] = 0.3 * w * (w * t).cos();
+            ddq[j] = -0.3 * w * w * (w * t).sin();
+        }
+        let mut tau = [0.0; 6];
+        a.rnea_into(&q, &dq, &ddq, &a.payload(), GRAVITY, &mut tau);
+        for j in 0..6 {
+            tau[j] -= a.joints()[j].armature * ddq[j];
+        }
+        (q, tau)
+    }
+
+    #[test]
+    fn a_lost_tpdo_of_one_joint_is_left_out_not_differentiated() {
+        // Every 7th cycle joint 2's TPDO is lost: motion-ctrl shows its last
+        // position and torque again while the others are fresh.
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let mut shown = sample(&a, 0.0);
+        let mut worst: f64 = 0.0;
+        for k in 0..2000 {
+            let (q, tau) = sample(&a, k as f64 * DT);
+            for j in 0..6 {
+                if !(j == 1 && k % 7 == 3) {
+                    shown.0[j] = q[j];
+                    shown.1[j] = tau[j];
+                }
+            }
+            assert_eq!(d.update(&a, &shown.0, &shown.1, DT), None, "cycle {k}");
+            if k > 10 {
+                worst = worst.max(d.tau_ext()[..6].iter().fold(0.0, |m, v| m.max(v.abs())));
+            }
+        }
+        assert!(d.stale_samples() > 200, "{}", d.stale_samples());
+        assert!(worst < 3.0, "{worst}");
+    }
+
+    #[test]
+    fn feedback_that_stays_stale_is_unreliable_not_a_collision() {
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let mut shown = sample(&a, 0.0);
+        let mut verdict = None;
+        for k in 0..400 {
+            let (q, tau) = sample(&a, k as f64 * DT);
+            for j in 0..6 {
+                // Joint 3's TPDOs stop coming after cycle 100.
+                if !(j == 2 && k > 100) {
+                    shown.0[j] = q[j];
+                    shown.1[j] = tau[j];
+                }
+            }
+            if let Some(v) = d.update(&a, &shown.0, &shown.1, DT) {
+                verdict = Some((k, v));
+                break;
+            }
+        }
+        let (k, v) = verdict.expect("said so");
+        assert_eq!(v, Verdict::Unreliable(Unreliable::Stale(2)));
+        let waited = (k - 100) as f64 * DT;
+        assert!(
+            (UNRELIABLE_S - DT..UNRELIABLE_S + 0.02).contains(&waited),
+            "{waited}"
+        );
+    }
+
+    #[test]
+    fn a_push_goes_on_counting_across_a_displaced_block() {
+        // A 30 N·m push from cycle 500; at cycle 505 one block is sampled a
+        // cycle late. The observer restarts from it keeping its estimate,
+        // and the push is still a collision.
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let mut hit = None;
+        for k in 0..700 {
+            let late = if k == 505 { DT } else { 0.0 };
+            let (q, mut tau) = sample(&a, k as f64 * DT + late);
+            if k >= 500 {
+                tau[1] -= 30.0;
+            }
+            if let Some(v) = d.update(&a, &q, &tau, DT) {
+                hit = Some((k, v));
+                break;
+            }
+        }
+        let (k, v) = hit.expect("detected");
+        assert!(matches!(v, Verdict::Collision(c) if c.joint == 1), "{v:?}");
+        assert!(d.restarts() >= 1);
+        assert!((505..=520).contains(&k), "{k}");
     }
 }

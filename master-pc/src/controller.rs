@@ -12,7 +12,7 @@ use proto::modbus::{to_micro, CommandWord, Feedback, Setpoints, MAX_JOINTS};
 use serde_json::{json, Value};
 
 use crate::cartesian::{LineMotion, LinePlan};
-use crate::collision::CollisionDetector;
+use crate::collision::{CollisionDetector, Verdict};
 use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
 use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
@@ -317,12 +317,19 @@ impl Controller {
                 )
             };
             let position_mode = self.supervisor.cyclic();
-            if let Some(c) = hit.filter(|_| position_mode) {
-                self.supervisor.protective_stop(Cause::Collision {
-                    joint: c.joint as u8,
-                    torque_mnm: (c.torque * 1e3) as i32,
-                    threshold_mnm: (c.threshold * 1e3) as i32,
-                });
+            match hit.filter(|_| position_mode) {
+                Some(Verdict::Collision(c)) => {
+                    self.supervisor.protective_stop(Cause::Collision {
+                        joint: c.joint as u8,
+                        torque_mnm: (c.torque * 1e3) as i32,
+                        threshold_mnm: (c.threshold * 1e3) as i32,
+                    });
+                }
+                Some(Verdict::Unreliable(why)) => {
+                    self.supervisor
+                        .protective_stop(Cause::EstimateUnreliable(why));
+                }
+                None => {}
             }
         }
         if self.supervisor.cyclic() {

@@ -117,6 +117,9 @@ pub enum Cause {
         /// The joint's threshold, mN·m.
         threshold_mnm: i32,
     },
+    /// The external torque estimate could not be kept up (stale or
+    /// displaced feedback) for longer than the collision stop allows.
+    EstimateUnreliable(crate::collision::Unreliable),
     /// A running `move_l` lost its IK solution (it was checked before it started).
     PathLost {
         /// Distance along the line where it happened, µm.
@@ -193,6 +196,17 @@ impl fmt::Display for Cause {
                 f64::from(torque_mnm) * 1e-3,
                 joint + 1,
                 f64::from(threshold_mnm) * 1e-3
+            ),
+            Cause::EstimateUnreliable(crate::collision::Unreliable::Stale(joint)) => write!(
+                f,
+                "collision stop unavailable: joint {}'s feedback stayed stale for over {:.0} ms (lost TPDOs) while it moved, so its external torque is unknown; check the CAN bus and send reset",
+                joint + 1,
+                crate::collision::UNRELIABLE_S * 1e3
+            ),
+            Cause::EstimateUnreliable(crate::collision::Unreliable::Displaced) => write!(
+                f,
+                "collision stop unavailable: for over {:.0} ms the feedback's samples did not match their bus cycles (a stalled service), so the external torque is unknown; send reset",
+                crate::collision::UNRELIABLE_S * 1e3
             ),
             Cause::PathLost { at_um } => write!(
                 f,
@@ -350,10 +364,14 @@ impl Supervisor {
         self.reset_settle_left = self.reset_settle_left.saturating_sub(1);
 
         // An emergency stop from another tier: motion-ctrl holds quick stop
-        // and reports it as its fault code.
+        // and reports it as its fault code. In a protective stop the master
+        // itself commands that quick stop, so the code is its own stop's
+        // echo, not an emergency stop (DESIGN §3); an emergency stop from
+        // elsewhere still holds after the reset and is taken then.
         if fb.fault == FaultCode::EmergencyStop as u16
             && !settling
             && self.state != OperatorState::EmergencyStop
+            && self.state != OperatorState::ProtectiveStop
         {
             self.go(
                 OperatorState::EmergencyStop,
@@ -893,5 +911,35 @@ mod tests {
         s.exception(2, EXCEPTION_LIMIT);
         assert_eq!(s.state(), OperatorState::Fault);
         assert!(s.fault().unwrap().to_string().contains("exception 02"));
+    }
+
+    #[test]
+    fn a_protective_stop_s_own_quick_stop_is_no_emergency_stop_and_reset_clears_it() {
+        let mut s = enabled();
+        let collision = Cause::Collision {
+            joint: 1,
+            torque_mnm: 30_000,
+            threshold_mnm: 15_000,
+        };
+        s.protective_stop(collision);
+        assert!(s.command_word().has(CommandWord::QUICK_STOP));
+        // motion-ctrl answers the quick stop with its fault code 7.
+        let mut f = fb(Cia402State::QuickStopActive);
+        f.fault = FaultCode::EmergencyStop as u16;
+        f.status.0 |= StatusWord::FAULT | StatusWord::QUICK_STOP;
+        for _ in 0..5 {
+            s.feedback(&f, DOF);
+        }
+        assert_eq!(s.state(), OperatorState::ProtectiveStop);
+        assert_eq!(s.fault(), Some(collision));
+        assert!(s.fault().unwrap().to_string().contains("collision"));
+        s.command(Op::Reset).unwrap();
+        assert_eq!(s.state(), OperatorState::Disabled);
+        assert!(!s.command_word().has(CommandWord::QUICK_STOP));
+        // A real emergency stop elsewhere still holds once the reset settled.
+        for _ in 0..=RESET_SETTLE_CYCLES {
+            s.feedback(&f, DOF);
+        }
+        assert_eq!(s.state(), OperatorState::EmergencyStop);
     }
 }

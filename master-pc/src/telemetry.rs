@@ -3,7 +3,9 @@
 use kinematics::{rpy_from_rotation, Assembly, JointKind};
 use nalgebra::Rotation3;
 use proto::canopen::Statusword;
-use proto::hmi::{AssemblyInfo, BusTelemetry, JointInfo, JointTelemetry, TcpPose, Telemetry};
+use proto::hmi::{
+    AssemblyInfo, BusTelemetry, JointInfo, JointTelemetry, OperatorState, TcpPose, Telemetry,
+};
 use proto::modbus::MAX_JOINTS;
 
 use crate::controller::Snapshot;
@@ -55,7 +57,14 @@ pub fn faults(s: &Snapshot, dof: usize) -> Vec<String> {
         out.push(format!("supervisor: {c}"));
     }
     if let Some(fb) = &s.feedback {
-        if fb.fault != 0 {
+        if fb.fault == proto::modbus::FaultCode::EmergencyStop as u16
+            && s.state == OperatorState::ProtectiveStop
+        {
+            out.push(format!(
+                "quick_stop: motion-ctrl holds the drives in quick stop for the protective stop (its fault code {}); send reset",
+                fb.fault
+            ));
+        } else if fb.fault != 0 {
             out.push(format!(
                 "{}: motion-ctrl fault code {}",
                 fault_code_name(fb.fault),
