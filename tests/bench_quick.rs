@@ -8,10 +8,11 @@ fn the_quick_bench_measures_every_figure() {
     let out = Command::new(env!("CARGO_BIN_EXE_modarm"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(["bench", "--quick", "--write", "-"])
-        // A check that the bench runs: on this shared VM the design's 3-cycle
-        // watchdog may stop the arm under load, which the bench reports as a
+        // A check that the bench runs: on this shared VM the design's
+        // watchdogs may stop the arm under load, which the bench reports as a
         // finding and this test is not about.
-        .env("MODARM_WATCHDOG_CYCLES", "10")
+        .env("MODARM_WATCHDOG_CYCLES", "25")
+        .env("MODARM_SIM_RPDO_TIMEOUT_MS", "100")
         .args([
             "--logs",
             &format!("{}/bench-logs", env!("CARGO_TARGET_TMPDIR")),

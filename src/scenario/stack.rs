@@ -167,13 +167,23 @@ impl Stack {
         };
         let launcher = Launcher::new(&args, TOKEN.into(), ADMIN_PASSWORD.into())?;
         let services = up::plan(&args);
-        // As in the end-to-end tests: this shared VM stalls for milliseconds
-        // under load, so the master watchdog gets 10 cycles unless the
-        // scenario (or the caller's environment) says otherwise.
-        let mut env: Vec<(String, String)> = vec![(
-            "MODARM_WATCHDOG_CYCLES".into(),
-            std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "10".into()),
-        )];
+        // As in the end-to-end tests: this shared VM stalls for tens of
+        // milliseconds under load, so the master watchdog gets 25 cycles and
+        // the drives' SYNC/RPDO watchdog 100 ms unless the scenario (or the
+        // caller's environment) says otherwise. `modarm bench` runs with the
+        // design's values.
+        let mut env: Vec<(String, String)> = [
+            ("MODARM_WATCHDOG_CYCLES", "25"),
+            ("MODARM_SIM_RPDO_TIMEOUT_MS", "100"),
+        ]
+        .into_iter()
+        .map(|(k, v)| {
+            (
+                k.to_string(),
+                std::env::var(k).unwrap_or_else(|_| v.to_string()),
+            )
+        })
+        .collect();
         env.extend(spec.env.iter().map(|(k, v)| (k.clone(), v.clone())));
         let mut stack = Stack {
             addrs,

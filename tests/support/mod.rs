@@ -19,6 +19,22 @@ pub const ADMIN_PASSWORD: &str = "e2e-admin";
 /// two-core machine are load enough, and the tests measure the system, not the machine.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// The watchdog settings the end-to-end tests run with (see `System::start`).
+pub fn relaxed_watchdogs() -> Vec<(String, String)> {
+    [
+        ("MODARM_WATCHDOG_CYCLES", "25"),
+        ("MODARM_SIM_RPDO_TIMEOUT_MS", "100"),
+    ]
+    .into_iter()
+    .map(|(k, v)| {
+        (
+            k.to_string(),
+            std::env::var(k).unwrap_or_else(|_| v.to_string()),
+        )
+    })
+    .collect()
+}
+
 /// A running `modarm up` and the addresses it printed.
 pub struct System {
     /// Held while this system runs.
@@ -49,16 +65,15 @@ impl System {
             .env("MODARM_MASTER_TOKEN", TOKEN)
             .env("MODARM_ADMIN_PASSWORD", ADMIN_PASSWORD)
             .env("RUST_LOG", "info")
-            // The master watchdog trips after 3 frozen cycles by default, and
-            // motion-ctrl's own service test proves that. These tests run four
-            // services beside Chromium on a shared two-core VM where a vCPU can
-            // stall for several milliseconds (measured: Modbus round trips over
-            // 5 ms under load), which is not what they test: they allow 10 cycles
-            // (20 ms) unless the caller sets MODARM_WATCHDOG_CYCLES.
-            .env(
-                "MODARM_WATCHDOG_CYCLES",
-                std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "10".into()),
-            )
+            // The watchdogs' design values (master sequence frozen 3 cycles;
+            // a drive without SYNC/RPDO for 20 ms) are proven by motion-ctrl's
+            // service test and drive-sim's unit tests, and `modarm bench` runs
+            // with them. These tests run four services beside Chromium on a
+            // shared two-core VM whose vCPUs stall for tens of milliseconds
+            // under load (seen: the drives' 20 ms watchdog tripping mid-test),
+            // which is not what they test: they allow 25 cycles (50 ms) and
+            // 100 ms unless the caller sets the variables.
+            .envs(relaxed_watchdogs())
             .stdout(Stdio::piped())
             .stderr(log)
             .spawn()
