@@ -21,6 +21,9 @@ pub const MIN_THRESHOLD_NM: f64 = 2.0;
 pub const FILTER_S: f64 = 0.025;
 /// Updates in a row over the threshold that make a collision.
 pub const CONFIRM_UPDATES: u8 = 2;
+/// Samples after a stall of every drive's feedback at once that only
+/// restart the observer (8 ms).
+const STALL_HOLD_UPDATES: u8 = 4;
 /// Updates after a bridge over stale samples before a crossing counts (8 ms).
 const SETTLE_UPDATES: u8 = 4;
 /// Stale samples in a row at most bridged (their interval added to the
@@ -44,7 +47,7 @@ const DISPLACED_FRACTION: f64 = 0.1;
 const DISPLACED_ACCEL: f64 = 25.0;
 /// Acceleration always accepted between two samples, rad/s² (a hard
 /// contact decelerates less).
-const DISPLACED_ACCEL_FAR: f64 = 100.0;
+const DISPLACED_ACCEL_FAR: f64 = 50.0;
 
 /// What an update found wrong.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -211,6 +214,9 @@ pub struct CollisionDetector {
     unreliable_s: f64,
     /// What kept the last samples out.
     unreliable_why: Unreliable,
+    /// Samples still to be taken as fresh starts after a stall of the
+    /// drives' feedback: the motion is disturbed while the chain catches up.
+    hold_left: u8,
     /// The next start keeps the estimate (a restart after a gap in the time
     /// base), rather than starting it from zero.
     keep: bool,
@@ -248,6 +254,7 @@ impl CollisionDetector {
             unreliable_s: 0.0,
             unreliable_why: Unreliable::Displaced,
             keep: false,
+            hold_left: 0,
             q_seen: [f64::NAN; MAX_JOINTS],
             tau_seen: [f64::NAN; MAX_JOINTS],
             over: [0; MAX_JOINTS],
@@ -329,6 +336,20 @@ impl CollisionDetector {
                 && tau[j] == self.tau_seen[j]
                 && self.v_known[j].abs() * step_dt > 3.0 * QUANTUM_RAD
         });
+        let moving = (0..n).filter(|&j| self.v_known[j].abs() * step_dt > 3.0 * QUANTUM_RAD);
+        let all_stale = stale.is_some()
+            && moving
+                .clone()
+                .all(|j| q[j] == self.q_seen[j] && tau[j] == self.tau_seen[j])
+            && moving.count() > 1;
+        if all_stale && !fresh_start {
+            // Every moving joint stale at once is no lost frame (those are
+            // each drive's own) but a stall of the drives' side: the
+            // setpoints reach them in a burst as it catches up, and for a few
+            // cycles the samples' instants and the torques' periods do not
+            // match. The estimate holds until the motion is smooth again.
+            self.hold_left = STALL_HOLD_UPDATES;
+        }
         self.q_seen[..n].copy_from_slice(&q[..n]);
         self.tau_seen[..n].copy_from_slice(&tau[..n]);
         if let Some(j) = stale.filter(|_| !fresh_start) {
@@ -346,7 +367,9 @@ impl CollisionDetector {
             return self.unreliable(step_dt);
         }
         let displaced = self.samples >= 2 && self.displaced(&q[..n], dt);
-        if displaced || self.skipped > MAX_SKIPPED {
+        let held = self.hold_left > 0;
+        self.hold_left = self.hold_left.saturating_sub(1);
+        if displaced || held || self.skipped > MAX_SKIPPED {
             // Sampled at another instant than its bus cycles say (a service
             // along the chain stalled), or after too many stale samples to
             // bridge: nothing is differentiated across the interval to the
@@ -816,5 +839,33 @@ mod tests {
         assert!(matches!(v, Verdict::Collision(c) if c.joint == 1), "{v:?}");
         assert!(d.restarts() >= 1);
         assert!((505..=520).contains(&k), "{k}");
+    }
+
+    #[test]
+    fn after_every_drive_stalled_at_once_the_estimate_holds_while_the_chain_catches_up() {
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let mut shown = sample(&a, 0.0);
+        for k in 0..300 {
+            shown = sample(&a, k as f64 * DT);
+            assert_eq!(d.update(&a, &shown.0, &shown.1, DT), None);
+        }
+        let before = *d.tau_ext();
+        // The same block again (no drive's TPDO came), then the catch-up:
+        // torques off by 40 N·m for the held samples are not taken in.
+        assert_eq!(d.update(&a, &shown.0, &shown.1, DT), None);
+        let restarts = d.restarts();
+        for k in 301..301 + usize::from(STALL_HOLD_UPDATES) {
+            let (q, mut tau) = sample(&a, k as f64 * DT);
+            tau[1] += 40.0;
+            assert_eq!(d.update(&a, &q, &tau, DT), None, "cycle {k}");
+            assert_eq!(*d.tau_ext(), before);
+        }
+        assert_eq!(d.restarts(), restarts + u64::from(STALL_HOLD_UPDATES));
+        for k in 305..400 {
+            let (q, tau) = sample(&a, k as f64 * DT);
+            assert_eq!(d.update(&a, &q, &tau, DT), None, "cycle {k}");
+        }
+        assert!(d.tau_ext()[1].abs() < 1.5, "{}", d.tau_ext()[1]);
     }
 }
