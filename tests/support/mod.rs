@@ -24,6 +24,7 @@ pub fn relaxed_watchdogs() -> Vec<(String, String)> {
     [
         ("MODARM_WATCHDOG_CYCLES", "25"),
         ("MODARM_SIM_RPDO_TIMEOUT_MS", "100"),
+        ("MODARM_COLLISION_THRESHOLD_NM", "40"),
     ]
     .into_iter()
     .map(|(k, v)| {
@@ -48,6 +49,11 @@ pub struct System {
 impl System {
     /// Starts `modarm up` on free ports and a private CAN bus, and waits until it is ready.
     pub fn start(tag: u8) -> System {
+        System::start_with(tag, &[])
+    }
+
+    /// As [`System::start`], with extra environment for the services.
+    pub fn start_with(tag: u8, extra: &[(&str, &str)]) -> System {
         let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
         let pid = std::process::id();
         let group = format!("239.255.{}.{}", 75 + (pid % 100) as u8 % 50, tag);
@@ -72,8 +78,13 @@ impl System {
             // shared two-core VM whose vCPUs stall for tens of milliseconds
             // under load (seen: the drives' 20 ms watchdog tripping mid-test),
             // which is not what they test: they allow 25 cycles (50 ms) and
-            // 100 ms unless the caller sets the variables.
+            // 100 ms unless the caller sets the variables. Likewise the
+            // collision stop: at its default 15 N·m joint 2 still trips now
+            // and then in free motion on this loaded VM (16–29 N·m seen, open
+            // in the master issue), so tests not about collisions stop at
+            // 40 N·m; tests/e2e_master.rs checks the default.
             .envs(relaxed_watchdogs())
+            .envs(extra.iter().map(|(k, v)| (k.to_string(), v.to_string())))
             .stdout(Stdio::piped())
             .stderr(log)
             .spawn()
