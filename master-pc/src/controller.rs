@@ -195,6 +195,11 @@ pub struct Controller {
     collision: CollisionDetector,
     /// motion-ctrl's cycle counter in the last feedback, to run the observer on bus cycles.
     bus_cycle: Option<u16>,
+    /// Whether the drives followed setpoints at the last feedback: the
+    /// observer starts afresh when they begin to, so nothing it learnt
+    /// before a stop (a velocity the brakes ended) is carried into the
+    /// next enable.
+    was_cyclic: bool,
     /// Last measured joint state.
     measured: Measured,
     /// Last good feedback, `None` while the link is down.
@@ -227,6 +232,7 @@ impl Controller {
             cartesian: None,
             collision,
             bus_cycle: None,
+            was_cyclic: false,
             measured: Measured::default(),
             feedback: None,
             exceptions: 0,
@@ -303,9 +309,11 @@ impl Controller {
             // nothing; bus cycles are taken to last one master period.
             let steps = self.bus_cycle.map_or(1, |last| fb.cycle.wrapping_sub(last));
             self.bus_cycle = Some(fb.cycle);
-            if steps > OBSERVER_GAP_CYCLES {
+            let cyclic_now = self.supervisor.cyclic();
+            if steps > OBSERVER_GAP_CYCLES || (cyclic_now && !self.was_cyclic) {
                 self.collision.reset();
             }
+            self.was_cyclic = cyclic_now;
             let hit = if steps == 0 {
                 None
             } else {
