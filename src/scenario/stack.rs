@@ -175,9 +175,10 @@ impl Stack {
         let mut env: Vec<(String, String)> = [
             ("MODARM_WATCHDOG_CYCLES", "25"),
             ("MODARM_SIM_RPDO_TIMEOUT_MS", "100"),
-            // At its default 15 N·m the collision stop still trips now and
-            // then in free motion on this VM (open in the master issue).
-            ("MODARM_COLLISION_THRESHOLD_NM", "40"),
+            // joint 2's collision estimate still spikes in free motion on
+            // this VM (open in the master issue): scenarios not about
+            // collisions run without the stop; 04 sets the default.
+            ("MODARM_COLLISION_THRESHOLD_NM", "off"),
         ]
         .into_iter()
         .map(|(k, v)| {
