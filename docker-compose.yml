@@ -32,6 +32,8 @@ services:
       MODARM_CAN: udp-broadcast://${MODARM_CAN_BROADCAST:-172.30.0.255}:47000
       MODARM_DRIVE_SIM_HTTP: 0.0.0.0:7300
       MODARM_ASSEMBLY: ${MODARM_ASSEMBLY:-paper-6dof}
+      # The drives' SYNC/RPDO watchdog, ms (the design's 20).
+      MODARM_SIM_RPDO_TIMEOUT_MS: ${MODARM_SIM_RPDO_TIMEOUT_MS:-20}
       RUST_LOG: ${RUST_LOG:-info}
     networks: [can, sim]
     healthcheck:
