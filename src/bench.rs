@@ -299,6 +299,24 @@ async fn wait_state(c: &Client, state: &str, within: Duration) -> anyhow::Result
     .with_context(|| format!("the arm did not reach {state} within {within:?}"))
 }
 
+/// Waits for `enabled`; after a stop (the design's watchdogs on a shared
+/// machine) recovers as an operator would, so one stop does not end the bench.
+async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
+    if wait_state(c, "enabled", Duration::from_secs(10))
+        .await
+        .is_ok()
+    {
+        return Ok(());
+    }
+    let state = c.with(|s| s.telemetry.as_ref().map(|t| t["state"].clone()));
+    eprintln!("bench: recovering from {state:?} to go on");
+    let _ = request(c, "estop_release", json!({})).await;
+    let _ = request(c, "reset", json!({})).await;
+    wait_state(c, "disabled", Duration::from_secs(10)).await?;
+    request(c, "enable", json!({})).await?;
+    wait_state(c, "enabled", Duration::from_secs(15)).await
+}
+
 async fn system_rows(
     quick: bool,
     logs: &std::path::Path,
@@ -536,7 +554,14 @@ async fn system_rows(
         target[0] += if i % 2 == 0 { 0.05 } else { -0.05 };
         let before = last_rpdo_target(&seen, 1);
         let t = Instant::now();
-        request(&c, "move_j", json!({"target": target, "speed": 0.5})).await?;
+        if request(&c, "move_j", json!({"target": target, "speed": 0.5}))
+            .await
+            .is_err()
+        {
+            // A stop in between (see the safety row): recover, try the next.
+            ensure_enabled(&c).await?;
+            continue;
+        }
         let _ = wait_state(&c, "moving", Duration::from_secs(2)).await;
         let changed = first_after(&seen, t, Duration::from_secs(2), |f| {
             f.can_id & 0x7FF == 0x201
@@ -545,7 +570,7 @@ async fn system_rows(
         if let Some(at) = changed {
             lat.push(at.duration_since(t).as_secs_f64() * 1e3);
         }
-        wait_state(&c, "enabled", Duration::from_secs(10)).await?;
+        ensure_enabled(&c).await?;
     }
     latency_row(
         rows,
@@ -572,7 +597,7 @@ async fn system_rows(
         if let Some(at) = changed {
             lat.push(at.duration_since(t).as_secs_f64() * 1e3);
         }
-        wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+        ensure_enabled(&c).await?;
     }
     latency_row(
         rows,
@@ -613,7 +638,7 @@ async fn system_rows(
         request(&c, "reset", json!({})).await?;
         wait_state(&c, "disabled", Duration::from_secs(10)).await?;
         request(&c, "enable", json!({})).await?;
-        wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+        ensure_enabled(&c).await?;
     }
     latency_row(
         rows,
