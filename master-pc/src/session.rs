@@ -551,9 +551,10 @@ impl Ctx {
                 Ok(payload) => ControlOp::SetPayload(payload),
                 Err(e) => return Some(Err(e)),
             },
-            Command::RunProgram(_) | Command::SetMode(_) => {
-                return Some(Err(not_available(&req.op)))
-            }
+            Command::RunProgram(_)
+            | Command::PauseProgram
+            | Command::ResumeProgram
+            | Command::SetMode(_) => return Some(Err(not_available(&req.op))),
         };
         match control(&self.shared, op).await {
             Ok(Reply::Done(v)) => Some(Ok(v)),

@@ -123,6 +123,8 @@ pub fn telemetry(seq: u64, s: &Snapshot, a: &Assembly) -> Telemetry {
             master_cycles: s.cycles,
             master_misses: s.misses,
         }),
+        program: None,
+        force: None,
     }
 }
 

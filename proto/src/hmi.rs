@@ -251,6 +251,55 @@ pub struct Telemetry {
     /// Field-level health as motion-ctrl reports it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bus: Option<BusTelemetry>,
+    /// The program being run or last run, while the master knows of one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub program: Option<ProgramTelemetry>,
+    /// The control mode and the force at the flange.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force: Option<ForceTelemetry>,
+}
+
+/// Progress of a program in telemetry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProgramTelemetry {
+    /// The name given in `run_program`, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// The waypoint being moved to (0-based); `count` when done.
+    pub index: usize,
+    /// Number of waypoints.
+    pub count: usize,
+    /// Where the program is.
+    pub state: ProgramState,
+    /// Why it ended, when it ended other than done.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+/// State of a program.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProgramState {
+    /// Moving through its waypoints.
+    Running,
+    /// Stopped on its path by `pause_program`; `resume_program` goes on.
+    Paused,
+    /// Reached its last waypoint.
+    Done,
+    /// Ended by `stop`, a stop or a fault before its last waypoint.
+    Stopped,
+}
+
+/// The control mode and the flange force in telemetry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ForceTelemetry {
+    /// The active control mode.
+    pub mode: ControlMode,
+    /// Estimated external wrench at the flange, base frame: N and N·m.
+    pub wrench: [f64; 6],
+    /// The force setpoint along tool z in force mode, N.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint_n: Option<f64>,
 }
 
 /// One joint in telemetry.
@@ -423,6 +472,9 @@ pub struct Ik {
 pub struct Program {
     /// Waypoints, in order.
     pub waypoints: Vec<Waypoint>,
+    /// A name to show in telemetry (the console's stored program name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
 }
 
 /// One waypoint of a program.
@@ -472,6 +524,10 @@ pub enum Command {
     Jog(Jog),
     /// Run a program.
     RunProgram(Program),
+    /// Pause the running program on its path.
+    PauseProgram,
+    /// Resume the paused program.
+    ResumeProgram,
     /// Set the control mode.
     SetMode(SetMode),
     /// Set the speed override.
@@ -503,6 +559,8 @@ impl Command {
         "move_p",
         "jog",
         "run_program",
+        "pause_program",
+        "resume_program",
         "set_mode",
         "set_speed_override",
         "set_payload",
@@ -548,6 +606,8 @@ impl Command {
             "move_p" => Command::MoveP(args(op, a)?),
             "jog" => Command::Jog(args(op, a)?),
             "run_program" => Command::RunProgram(args(op, a)?),
+            "pause_program" => none(op, a).map(|_| Command::PauseProgram)?,
+            "resume_program" => none(op, a).map(|_| Command::ResumeProgram)?,
             "set_mode" => Command::SetMode(args(op, a)?),
             "set_speed_override" => Command::SetSpeedOverride(args(op, a)?),
             "set_payload" => Command::SetPayload(args(op, a)?),
@@ -711,10 +771,64 @@ mod tests {
             },
             faults: vec![],
             bus: None,
+            program: None,
+            force: None,
         };
         let line = to_line(&ServerMessage::Telemetry(t.clone()));
         assert!(line.contains("\"state\":\"protective_stop\""));
+        assert!(
+            !line.contains("program"),
+            "absent parts are left out: {line}"
+        );
+        let back: ServerMessage = serde_json::from_str(&line).unwrap();
+        assert_eq!(back, ServerMessage::Telemetry(t.clone()));
+        let t = Telemetry {
+            program: Some(ProgramTelemetry {
+                name: Some("pick".into()),
+                index: 1,
+                count: 3,
+                state: ProgramState::Paused,
+                message: None,
+            }),
+            force: Some(ForceTelemetry {
+                mode: ControlMode::Force,
+                wrench: [0.0, 0.0, -20.0, 0.0, 0.0, 0.0],
+                setpoint_n: Some(20.0),
+            }),
+            ..t
+        };
+        let line = to_line(&ServerMessage::Telemetry(t.clone()));
+        assert!(line.contains("\"state\":\"paused\""), "{line}");
+        assert!(line.contains("\"mode\":\"force\""), "{line}");
         let back: ServerMessage = serde_json::from_str(&line).unwrap();
         assert_eq!(back, ServerMessage::Telemetry(t));
+    }
+
+    #[test]
+    fn program_ops_parse() {
+        let r = Request {
+            id: 3,
+            op: "pause_program".into(),
+            args: json!({}),
+        };
+        assert_eq!(Command::parse(&r).unwrap(), Command::PauseProgram);
+        let r = Request {
+            id: 4,
+            op: "resume_program".into(),
+            args: json!({"at": 2}),
+        };
+        assert_eq!(Command::parse(&r).unwrap_err().code, ErrorCode::BadRequest);
+        let r = Request {
+            id: 5,
+            op: "run_program".into(),
+            args: json!({"name": "pick", "waypoints": [{"move": "move_j", "target": [0.0, 0.0]}]}),
+        };
+        match Command::parse(&r).unwrap() {
+            Command::RunProgram(p) => {
+                assert_eq!(p.name.as_deref(), Some("pick"));
+                assert_eq!(p.waypoints.len(), 1);
+            }
+            other => panic!("parsed as {other:?}"),
+        }
     }
 }

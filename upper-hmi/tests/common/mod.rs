@@ -135,6 +135,8 @@ pub fn telemetry(seq: u64) -> Telemetry {
         },
         faults: vec![],
         bus: None,
+        program: None,
+        force: None,
     }
 }
 
