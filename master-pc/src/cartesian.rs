@@ -11,7 +11,7 @@
 
 use kinematics::{rotation_from_rpy, Assembly, IkResult, JointKind};
 use nalgebra::{
-    Isometry3, Matrix3, Matrix6, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6,
+    Isometry3, Matrix3, Matrix6, Rotation3, SMatrix, Translation3, UnitQuaternion, Vector3, Vector6,
 };
 use proto::hmi::{ErrorBody, ErrorCode, TcpPose};
 use proto::modbus::MAX_JOINTS;
@@ -82,6 +82,15 @@ impl Pose {
         let (r, p) = a.fk_parts(q);
         Pose { r, p }
     }
+}
+
+/// The unit quaternion of a rotation matrix, in closed form. nalgebra's
+/// `UnitQuaternion::from_matrix` iterates from the identity and does not
+/// get away from it for a turn of nearly half a revolution (the flange
+/// pointing down), which made a line from such a pose start half a turn
+/// off.
+fn quaternion(r: &Matrix3<f64>) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r))
 }
 
 /// The rotation vector (axis × angle) taking `from` to `to`, base frame.
@@ -231,10 +240,7 @@ fn ik_solutions(a: &Assembly, target: &Pose, seed: &[f64]) -> Result<IkResult, E
             ),
         ));
     }
-    let iso = Isometry3::from_parts(
-        Translation3::from(target.p),
-        UnitQuaternion::from_matrix(&target.r),
-    );
+    let iso = Isometry3::from_parts(Translation3::from(target.p), quaternion(&target.r));
     let r = a.ik(&iso, seed);
     if r.solutions.is_empty() {
         return Err(ErrorBody::new(
@@ -312,8 +318,8 @@ pub struct LinePath {
 impl LinePath {
     /// The line from `from` to `to`.
     pub fn new(from: &Pose, to: &Pose) -> LinePath {
-        let q0 = UnitQuaternion::from_matrix(&from.r);
-        let mut q1 = UnitQuaternion::from_matrix(&to.r);
+        let q0 = quaternion(&from.r);
+        let mut q1 = quaternion(&to.r);
         // The short way round.
         if q0.coords.dot(&q1.coords) < 0.0 {
             q1 = UnitQuaternion::new_unchecked(-q1.into_inner());
@@ -581,6 +587,11 @@ impl LineMotion {
     /// Decelerates to rest along the line.
     pub fn stop(&mut self) {
         if let Phase::Profile(t) = self.phase {
+            if t >= self.plan.ta + self.plan.tc {
+                // The final deceleration already ends at rest on the line's
+                // end; a stop ramp from its speed would run past it.
+                return;
+            }
             let (s0, _) = profile(self.plan.v, self.plan.ta, self.plan.tc, t);
             let v0 = self.sd;
             self.phase = Phase::Stopping {
@@ -823,5 +834,32 @@ mod tests {
         let p = Pose::at(&a, &out.q[..6]).p;
         assert!(p.x < from.p.x - 0.01 && p.x > to.p.x + 0.01, "{}", p.x);
         assert!((p.y - from.p.y).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_line_from_a_pose_pointing_down_starts_where_the_arm_is() {
+        // A flange pointing down as the tracking left it: half a turn about
+        // y with rounding in the off-diagonals, the case nalgebra's
+        // iterative matrix-to-quaternion conversion got wrong.
+        let a = arm();
+        let start = [
+            0.025264947902931746,
+            -1.2999436766810517,
+            2.4896054600184194,
+            -1.9447792692106296e-15,
+            1.9519308702524256,
+            0.025264947902933564,
+        ];
+        let from = Pose::at(&a, &start);
+        let to = Pose::from_wire(&TcpPose {
+            position: [0.4, 0.0, 0.3],
+            rpy: [0.0, std::f64::consts::PI, 0.0],
+        })
+        .unwrap();
+        let path = LinePath::new(&from, &to);
+        assert!(path.angle() < 1e-9, "{}", path.angle());
+        assert!((path.pose_at(0.0).r - from.r).norm() < 1e-9);
+        let plan = plan_line(&a, &start, &to, Some(0.2)).unwrap().unwrap();
+        assert!((Pose::at(&a, &plan.end[..6]).p - to.p).norm() < 1e-6);
     }
 }

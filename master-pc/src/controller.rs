@@ -15,6 +15,7 @@ use crate::cartesian::{LineMotion, LinePlan};
 use crate::collision::{CollisionDetector, Verdict};
 use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
+use crate::program::{ProgramPlan, ProgramRun, ProgramStatus, Resume, ResumeLine};
 use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
 
 /// Bus cycles between two feedback blocks beyond which the observer restarts.
@@ -122,6 +123,12 @@ pub enum ControlOp {
     SetSpeedOverride(f64),
     /// The load at the flange the model (the external torque observer) uses.
     SetPayload(Payload),
+    /// Run a program, checked from end to end off the cycle.
+    RunProgram(Box<ProgramPlan>),
+    /// Decelerate the running program on its path and hold.
+    PauseProgram,
+    /// Go on with the paused program (a line replanned off the cycle).
+    ResumeProgram(Box<Resume>),
 }
 
 /// How the controller answered a command.
@@ -164,6 +171,8 @@ pub struct Snapshot {
     pub tau_ext: [f64; MAX_JOINTS],
     /// The position the planner holds (where the next motion starts).
     pub hold: [f64; MAX_JOINTS],
+    /// The program running, paused or run last.
+    pub program: Option<ProgramStatus>,
 }
 
 /// A running motion other than a joint move.
@@ -212,6 +221,9 @@ pub struct Controller {
     setpoint: Setpoint,
     /// The setpoints the next transaction writes.
     setpoints: Setpoints,
+    /// The program running or paused, or the last one with how it ended
+    /// (kept for telemetry until the next `run_program`).
+    program: Option<ProgramRun>,
 }
 
 impl Controller {
@@ -245,6 +257,7 @@ impl Controller {
                 joint_count: dof as u16,
                 ..Default::default()
             },
+            program: None,
         }
     }
 
@@ -340,6 +353,9 @@ impl Controller {
                 None => {}
             }
         }
+        if let Some(p) = &mut self.program {
+            p.supervise(self.supervisor.state(), self.supervisor.fault());
+        }
         if self.supervisor.cyclic() {
             self.step_motion(dt);
         }
@@ -380,10 +396,7 @@ impl Controller {
         match &mut self.cartesian {
             None => {
                 if let Some(f) = self.planner.step(dt, &mut self.setpoint) {
-                    self.supervisor.motion_ended(match f {
-                        Finish::Reached => Cause::MotionFinished,
-                        Finish::Stopped => Cause::MotionStopped,
-                    });
+                    self.motion_ended(f);
                 }
             }
             Some(Cartesian::Line(m)) => {
@@ -393,10 +406,7 @@ impl Controller {
                     Ok(Some(f)) => {
                         self.planner.hold_at(&self.setpoint.q[..n]);
                         self.cartesian = None;
-                        self.supervisor.motion_ended(match f {
-                            Finish::Reached => Cause::MotionFinished,
-                            Finish::Stopped => Cause::MotionStopped,
-                        });
+                        self.motion_ended(f);
                     }
                     Err(lost) => {
                         self.cartesian = None;
@@ -415,6 +425,149 @@ impl Controller {
                 }
             }
         }
+    }
+
+    /// A joint move or a line came to rest: a running program goes on with
+    /// its next waypoint in the same cycle, anything else ends the motion.
+    fn motion_ended(&mut self, f: Finish) {
+        if let Some(p) = &mut self.program {
+            p.advance(f);
+        }
+        if self.program_go().is_none() {
+            self.supervisor.motion_ended(match f {
+                Finish::Reached => Cause::MotionFinished,
+                Finish::Stopped => Cause::MotionStopped,
+            });
+        }
+    }
+
+    /// Starts the running program's current segment from where the arm is
+    /// held, passing over segments that are already there; the duration of
+    /// the motion started (at the override asked for), if one started. No
+    /// allocation.
+    fn program_go(&mut self) -> Option<f64> {
+        while let Some(seg) = self.program.as_ref().and_then(ProgramRun::next_segment) {
+            match seg {
+                crate::program::Segment::Joint { target, speed, .. } => {
+                    match self.planner.move_j(&target[..self.dof], speed) {
+                        Ok(d) if self.planner.is_moving() => return Some(d),
+                        Ok(_) => {}
+                        Err(_) => {
+                            if let Some(p) = &mut self.program {
+                                p.finish(crate::program::ProgramEnd::SegmentRefused);
+                            }
+                            return None;
+                        }
+                    }
+                }
+                crate::program::Segment::Line {
+                    plan: Some(plan), ..
+                } => {
+                    self.cartesian = Some(Cartesian::Line(LineMotion::new(plan)));
+                    return Some(plan.duration() / self.planner.requested_override());
+                }
+                crate::program::Segment::Line { plan: None, .. } => {}
+            }
+            if let Some(p) = &mut self.program {
+                p.advance(Finish::Reached);
+            }
+        }
+        None
+    }
+
+    fn run_program(&mut self, plan: Box<ProgramPlan>) -> Result<Reply, ErrorBody> {
+        self.supervisor.may_move()?;
+        let n = self.dof;
+        let hold = self.planner.hold();
+        if (0..n).any(|j| (plan.start[j] - hold[j]).abs() > 1e-9) {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                "the arm moved while the program was being checked; send run_program again",
+            ));
+        }
+        let duration = plan.duration() / self.planner.requested_override();
+        let run = self.program.as_ref().map_or(1, |p| p.run() + 1);
+        let p = ProgramRun::new(plan, run);
+        let count = p.count();
+        self.program = Some(p);
+        let _ = self.begin_program_motion();
+        Ok(Reply::Done(
+            json!({ "waypoints": count, "duration_s": duration }),
+        ))
+    }
+
+    /// Starts the program's current segment and tells the supervisor the
+    /// arm moves; the duration of that segment, if one started.
+    fn begin_program_motion(&mut self) -> Option<f64> {
+        let d = self.program_go()?;
+        if let Some(seg) = self.program.as_ref().and_then(ProgramRun::current) {
+            self.supervisor.begin_motion(seg.op());
+        }
+        Some(d)
+    }
+
+    fn pause_program(&mut self) -> Result<Reply, ErrorBody> {
+        let p = self
+            .program
+            .as_mut()
+            .ok_or_else(crate::program::no_program_running)?;
+        p.pause()?;
+        let (index, count) = (p.index(), p.count());
+        match &mut self.cartesian {
+            Some(Cartesian::Line(m)) => m.stop(),
+            Some(Cartesian::Jog(m)) => m.stop(),
+            None => self.planner.stop(),
+        }
+        if !self.planner.is_moving() && self.cartesian.is_none() {
+            self.motion_ended(Finish::Stopped);
+        }
+        Ok(Reply::Done(
+            json!({ "state": "paused", "waypoint": index + 1, "waypoints": count }),
+        ))
+    }
+
+    fn resume_program(&mut self, r: Resume) -> Result<Reply, ErrorBody> {
+        let p = self
+            .program
+            .as_ref()
+            .ok_or_else(crate::program::no_program_paused)?;
+        p.check_resume(&r)?;
+        self.supervisor.may_move()?;
+        let n = self.dof;
+        if let ResumeLine::Line(plan) = &r.line {
+            let hold = self.planner.hold();
+            if (0..n).any(|j| (plan.start[j] - hold[j]).abs() > 1e-9) {
+                return Err(ErrorBody::new(
+                    ErrorCode::Busy,
+                    "the arm moved while the resume was being planned; send resume_program again",
+                ));
+            }
+        }
+        let (index, count, rest) = (p.index(), p.count(), p.rest_duration());
+        if let Some(p) = &mut self.program {
+            p.resume();
+        }
+        let ov = self.planner.requested_override();
+        let now = match r.line {
+            ResumeLine::Line(plan) => {
+                self.cartesian = Some(Cartesian::Line(LineMotion::new(plan)));
+                self.supervisor.begin_motion(Op::MoveL);
+                plan.duration() / ov
+            }
+            ResumeLine::AtTarget => {
+                if let Some(p) = &mut self.program {
+                    p.advance(Finish::Reached);
+                }
+                self.begin_program_motion().unwrap_or(0.0)
+            }
+            ResumeLine::Joint => self.begin_program_motion().unwrap_or(0.0),
+        };
+        Ok(Reply::Done(json!({
+            "state": "running",
+            "waypoint": index + 1,
+            "waypoints": count,
+            "duration_s": now + rest / ov,
+        })))
     }
 
     /// Applies an operator command between cycles.
@@ -449,6 +602,9 @@ impl Controller {
                 done(self)
             }
             ControlOp::Stop => {
+                if let Some(p) = &mut self.program {
+                    p.finish(crate::program::ProgramEnd::Stop);
+                }
                 match &mut self.cartesian {
                     Some(Cartesian::Line(m)) => m.stop(),
                     Some(Cartesian::Jog(m)) => m.stop(),
@@ -485,6 +641,9 @@ impl Controller {
             ControlOp::MoveP(m) => self.start_move(Op::MoveP, &m.target, m.speed),
             ControlOp::MoveL(plan) => self.start_line(*plan),
             ControlOp::Jog(j) => self.jog(&j),
+            ControlOp::RunProgram(plan) => self.run_program(plan),
+            ControlOp::PauseProgram => self.pause_program(),
+            ControlOp::ResumeProgram(r) => self.resume_program(*r),
         }
     }
 
@@ -567,6 +726,7 @@ impl Controller {
                 h[..self.dof].copy_from_slice(self.planner.hold());
                 h
             },
+            program: self.program.as_ref().map(ProgramRun::status),
         }
     }
 }

@@ -19,6 +19,7 @@ pub mod jog;
 pub mod ledger;
 pub mod metrics;
 pub mod planner;
+pub mod program;
 pub mod server;
 pub mod session;
 pub mod supervisor;

@@ -343,6 +343,12 @@ impl Planner {
     /// Decelerates the running move to rest along its path; the arm then holds there.
     pub fn stop(&mut self) {
         if let Some(Motion::Profile { v, ta, tc, t }) = self.motion {
+            if t >= ta + tc {
+                // Already in the final deceleration, which brings the arm
+                // to rest at the target; a stop ramp from the speed there
+                // would run past the target.
+                return;
+            }
             let (s0, sd) = profile(v, ta, tc, t);
             let v0 = sd * self.speed_override;
             if v0 <= 0.0 {
@@ -588,6 +594,25 @@ mod tests {
         let (trace, f) = run(&mut p, 10);
         assert_eq!(f, None);
         assert_eq!(trace[9][0], last[0]);
+    }
+
+    #[test]
+    fn a_stop_in_the_final_deceleration_ends_at_the_target_not_past_it() {
+        let target = [1.0, 0.5, -1.0];
+        let mut p = Planner::with_axes(axes());
+        p.move_j(&target, Some(1.0)).unwrap();
+        let (whole, _) = run(&mut p, 100_000);
+        // Stop halfway through the last deceleration (0.3 s at full speed).
+        let mut p = Planner::with_axes(axes());
+        p.move_j(&target, Some(1.0)).unwrap();
+        run(&mut p, whole.len() - 75);
+        p.stop();
+        let (trace, f) = run(&mut p, 10_000);
+        assert_eq!(f, Some(Finish::Reached));
+        for q in &trace {
+            assert!(q[0] <= target[0] + 1e-12, "{} past {}", q[0], target[0]);
+        }
+        assert_eq!(p.hold(), &target);
     }
 
     #[test]

@@ -8,8 +8,8 @@ use futures::StreamExt;
 use kinematics::Assembly;
 use proto::hmi::{
     parse_client_line, to_line, AssemblyInfo, ClientMessage, Command, ErrorBody, ErrorCode, Event,
-    Hello, MoveJ, OperatorState, Request, Response, Role, ServerMessage, Welcome, MAX_LINE_BYTES,
-    PROTOCOL_VERSION,
+    Hello, MoveJ, OperatorState, ProgramState, Request, Response, Role, ServerMessage, Welcome,
+    MAX_LINE_BYTES, PROTOCOL_VERSION,
 };
 use serde_json::{json, Value};
 use tokio::io::AsyncWriteExt;
@@ -26,6 +26,7 @@ use crate::cycle::ControlRequest;
 use crate::framing::{Frame, LineCodec};
 use crate::ledger::{Claim, RequestLedger};
 use crate::metrics::Metrics;
+use crate::program;
 use crate::supervisor::state_name;
 use crate::telemetry::{pose, telemetry};
 
@@ -551,10 +552,25 @@ impl Ctx {
                 Ok(payload) => ControlOp::SetPayload(payload),
                 Err(e) => return Some(Err(e)),
             },
-            Command::RunProgram(_)
-            | Command::PauseProgram
-            | Command::ResumeProgram
-            | Command::SetMode(_) => return Some(Err(not_available(&req.op))),
+            Command::PauseProgram => ControlOp::PauseProgram,
+            Command::RunProgram(_) | Command::ResumeProgram => {
+                // Checking a program (or replanning the line a resume goes
+                // on with) takes many IK solves: off the connection's task,
+                // as for move_l.
+                let shared = self.shared.clone();
+                let out = self.out.clone();
+                let ident = self.ident.clone();
+                let id = req.id;
+                tokio::spawn(async move {
+                    let r = match cmd {
+                        Command::RunProgram(p) => run_program(&shared, p).await,
+                        _ => resume_program(&shared).await,
+                    };
+                    finish(&shared, &out, &ident, id, r).await;
+                });
+                return None;
+            }
+            Command::SetMode(_) => return Some(Err(not_available(&req.op))),
         };
         match control(&self.shared, op).await {
             Ok(Reply::Done(v)) => Some(Ok(v)),
@@ -623,6 +639,67 @@ async fn move_l(shared: &Shared, target: Pose, speed: Option<f64>) -> Result<Val
             Reply::Done(v) => Ok(v),
             Reply::EnablePending => Err(internal()),
         },
+    }
+}
+
+/// Checks a program from the held position off the cycle, then hands the
+/// checked program to the cycle.
+async fn run_program(shared: &Shared, p: proto::hmi::Program) -> Result<Value, ErrorBody> {
+    program::check_shape(&p)?;
+    let snap = *shared.snapshot.borrow();
+    program::refuse_early(snap.state)?;
+    let a = shared.assembly.clone();
+    let start = snap.hold[..a.dof()].to_vec();
+    let plan = tokio::task::spawn_blocking(move || program::plan(&a, &start, &p))
+        .await
+        .map_err(|_| internal())??;
+    match control(shared, ControlOp::RunProgram(Box::new(plan))).await? {
+        Reply::Done(v) => Ok(v),
+        Reply::EnablePending => Err(internal()),
+    }
+}
+
+/// Replans the line a paused program was heading along from where the arm
+/// holds (off the cycle), then has the cycle go on.
+async fn resume_program(shared: &Shared) -> Result<Value, ErrorBody> {
+    let snap = *shared.snapshot.borrow();
+    let mut resume = program::Resume {
+        run: None,
+        index: 0,
+        line: program::ResumeLine::Joint,
+    };
+    if let Some(st) = snap
+        .program
+        .filter(|st| st.state == ProgramState::Paused && !st.pausing)
+    {
+        resume.run = Some(st.run);
+        resume.index = st.index;
+        if let Some(goal) = st.resume_line {
+            program::refuse_early(snap.state)?;
+            let a = shared.assembly.clone();
+            let start = snap.hold[..a.dof()].to_vec();
+            let line = tokio::task::spawn_blocking(move || {
+                plan_line(&a, &start, &goal.target, goal.speed)
+            })
+            .await
+            .map_err(|_| internal())?
+            .map_err(|e| {
+                ErrorBody::new(
+                    e.code,
+                    format!(
+                        "waypoint {} of {} (move_l) cannot be resumed from here and nothing moved: {}",
+                        st.index + 1,
+                        st.count,
+                        e.message
+                    ),
+                )
+            })?;
+            resume.line = line.map_or(program::ResumeLine::AtTarget, program::ResumeLine::Line);
+        }
+    }
+    match control(shared, ControlOp::ResumeProgram(Box::new(resume))).await? {
+        Reply::Done(v) => Ok(v),
+        Reply::EnablePending => Err(internal()),
     }
 }
 

@@ -123,7 +123,7 @@ pub fn telemetry(seq: u64, s: &Snapshot, a: &Assembly) -> Telemetry {
             master_cycles: s.cycles,
             master_misses: s.misses,
         }),
-        program: None,
+        program: s.program.map(|p| p.to_wire()),
         force: None,
     }
 }

@@ -346,11 +346,11 @@ async fn hello_with_the_token_gets_the_assembly_and_health_reports() {
         "{r}"
     );
     let r = c.request(3, "run_program", json!({"waypoints":[]})).await;
-    assert_eq!(r["error"]["code"], "unknown_op");
+    assert_eq!(r["error"]["code"], "bad_request");
     assert!(r["error"]["message"]
         .as_str()
         .unwrap()
-        .contains("not available"));
+        .contains("no waypoints"));
 
     // The link comes up by itself and lands in disabled.
     c.state("disabled").await;
