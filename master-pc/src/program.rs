@@ -1078,6 +1078,18 @@ mod tests {
         assert_eq!((st.state, st.index), (ProgramState::Paused, 1));
         let goal = st.resume_line.expect("a line to replan");
         assert!((goal.target.p - nalgebra::Vector3::new(0.4, 0.0, 0.3)).norm() < 1e-12);
+        // A resume planned for another waypoint, or without the line, is refused.
+        for (index, line) in [(0, ResumeLine::AtTarget), (1, ResumeLine::Joint)] {
+            let e =
+                b.c.command(ControlOp::ResumeProgram(Box::new(Resume {
+                    run: Some(st.run),
+                    index,
+                    line,
+                })))
+                .unwrap_err();
+            assert_eq!(e.code, ErrorCode::Busy, "{e:?}");
+        }
+        assert_eq!(b.status().state, ProgramState::Paused);
         b.resume().unwrap();
         trace.extend(b.run_until(20_000, |b| b.status().index == 2));
         for q in &trace {
@@ -1182,6 +1194,49 @@ mod tests {
                 .unwrap_err();
         assert_eq!(e.code, ErrorCode::Busy);
         assert!(b.c.snapshot().program.is_none());
+    }
+
+    #[test]
+    fn a_paused_program_resumes_from_wherever_the_arm_was_moved_and_disable_ends_it() {
+        let a = arm();
+        let mut b = Bench::enabled_at(Q0);
+        let program = three(&a, None);
+        let checked = plan(&a, &Q0, &program).unwrap();
+        b.run(&program).unwrap();
+        b.steps(150);
+        b.c.command(ControlOp::PauseProgram).unwrap();
+        b.run_until(5_000, |b| b.c.state() == OperatorState::Enabled);
+        // Moved elsewhere while paused: the program stays paused.
+        let away = [0.0, -1.0, 1.2, 0.0, 0.6, 0.0];
+        b.c.command(ControlOp::MoveJ(MoveJ {
+            target: away.to_vec(),
+            speed: Some(1.0),
+        }))
+        .unwrap();
+        b.run_until(10_000, |b| b.c.state() == OperatorState::Enabled);
+        assert!(close(&b.q, &away, 1e-5));
+        assert_eq!(b.status().state, ProgramState::Paused);
+        b.resume().unwrap();
+        b.run_until(20_000, |b| b.status().index == 1);
+        assert!(close(&b.q, &checked.segments[0].end()[..6], 1e-5));
+        b.run_until(20_000, |b| b.c.state() == OperatorState::Enabled);
+        assert_eq!(b.status().state, ProgramState::Done);
+
+        // A new run_program replaces a paused one; disable ends it.
+        b.run(&three(&a, Some("again"))).unwrap();
+        b.steps(100);
+        b.c.command(ControlOp::PauseProgram).unwrap();
+        b.run_until(5_000, |b| b.c.state() == OperatorState::Enabled);
+        b.run(&three(&a, Some("third"))).unwrap();
+        assert_eq!(b.status().name.get(), Some("third"));
+        assert_eq!(b.status().state, ProgramState::Running);
+        b.steps(100);
+        b.c.command(ControlOp::Disable).unwrap();
+        b.step();
+        let st = b.status();
+        assert_eq!(st.state, ProgramState::Stopped);
+        let msg = st.to_wire().message.unwrap();
+        assert!(msg.contains("disabled"), "{msg}");
     }
 
     impl Bench {
