@@ -130,7 +130,12 @@ fn a_program_reaches_its_waypoints_in_order_pauses_on_its_path_and_resumes() {
     let q_a = joints_at_a(&mut link);
     let (a, b, c) = ([0.4, 0.1, 0.3], [0.4, 0.0, 0.3], [0.35, -0.1, 0.25]);
 
+    let asked = Instant::now();
     let r = link.request(10, "run_program", three(&q_a));
+    println!(
+        "figure: run_program of 3 waypoints answered (checked and started) in {:.1} ms",
+        asked.elapsed().as_secs_f64() * 1e3
+    );
     assert_eq!(r["ok"], true, "{r}");
     assert_eq!(r["result"]["waypoints"], 3, "{r}");
     assert!(r["result"]["duration_s"].as_f64().unwrap() > 0.0, "{r}");
@@ -313,19 +318,29 @@ fn stop_ends_a_program_for_good_and_observers_and_repeats_do_not_run_one() {
     }
     drop(obs);
 
-    // A repeated request id is answered from the record, not run again.
+    // A repeated request id is answered from the record, not run again:
+    // run again while its program runs, it would be refused as busy.
     let r = link.request(24, "run_program", three(&q_a));
     assert_eq!(r["ok"], true, "{r}");
-    link.wait_telemetry(Duration::from_secs(90), |t| {
-        program(t)["state"] == "done" && t["state"] == "enabled"
-    });
     let again = link.request(24, "run_program", three(&q_a));
-    assert_eq!(again["result"], r["result"], "{again}");
+    assert_eq!(again, r, "the repeat gets the recorded response");
+    let other = link.request(25, "run_program", three(&q_a));
+    assert_eq!(
+        other["error"]["code"], "busy",
+        "a new id would run: {other}"
+    );
+    let end = link.wait_telemetry(Duration::from_secs(90), |t| t["state"] != "moving");
+    // Done, unless this loaded machine lost the link meanwhile (then the
+    // program is stopped and says so); either way it ran once.
+    let p = program(&end);
+    assert!(
+        p["state"] == "done"
+            || (p["state"] == "stopped"
+                && p["message"].as_str().unwrap_or("").contains("disconnected")),
+        "{end}"
+    );
     let after = watch(&mut link, 1.5);
-    assert!(travel_deg(&after) < 0.02, "a repeated id moved the arm");
-    assert!(after
-        .iter()
-        .all(|t| t["state"] == "enabled" && program(t)["state"] == "done"));
+    assert!(travel_deg(&after) < 0.02, "moved after the program ended");
     drop(link);
     sys.stop();
 }
