@@ -16,7 +16,7 @@ use serde_json::{json, Value};
 
 use crate::scenario::client::{Client, Hello};
 use crate::scenario::file::SystemSpec;
-use crate::scenario::stack::{Stack, TOKEN};
+use crate::scenario::stack::{Stack, ADMIN_PASSWORD, TOKEN};
 
 /// Arguments of `modarm bench`.
 #[derive(clap::Args, Debug)]
@@ -317,6 +317,49 @@ async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
     wait_state(c, "enabled", Duration::from_secs(15)).await
 }
 
+/// Moves the arm back and forth between two poses for `secs`; the stops seen
+/// on the way (each recovered from as an operator would).
+async fn shuttle(c: &Client, secs: f64) -> anyhow::Result<Vec<String>> {
+    let t0 = Instant::now();
+    let poses = [
+        json!([0.6, -1.0, 1.1, 0.3, 0.6, 0.2]),
+        json!([-0.6, -1.3, 1.2, -0.3, 0.9, -0.2]),
+    ];
+    let mut k = 0;
+    let mut stops = Vec::new();
+    while t0.elapsed().as_secs_f64() < secs {
+        request(c, "move_j", json!({"target": poses[k % 2], "speed": 0.8})).await?;
+        k += 1;
+        let _ = wait_state(c, "moving", Duration::from_secs(2)).await;
+        let _ = c
+            .until(Duration::from_secs(30), |s| {
+                s.telemetry
+                    .as_ref()
+                    .filter(|t| t["state"] != "moving")
+                    .map(|_| ())
+            })
+            .await;
+        if c.with(|s| s.telemetry.as_ref().map(|t| t["state"] != "enabled"))
+            .unwrap_or(true)
+        {
+            // A stop is a finding, not the end of the bench: count it, say why,
+            // recover as an operator would, and go on.
+            let t = c.with(|s| s.telemetry.clone()).unwrap_or_default();
+            stops.push(format!(
+                "{} after {:.1} s: {}",
+                t["state"],
+                t0.elapsed().as_secs_f64(),
+                t["faults"]
+            ));
+            request(c, "reset", json!({})).await?;
+            wait_state(c, "disabled", Duration::from_secs(10)).await?;
+            request(c, "enable", json!({})).await?;
+            wait_state(c, "enabled", Duration::from_secs(15)).await?;
+        }
+    }
+    Ok(stops)
+}
+
 async fn system_rows(
     quick: bool,
     logs: &std::path::Path,
@@ -388,41 +431,7 @@ async fn system_rows(
         .map(|(_, p)| proc_usage(p))
         .collect();
     let t0 = Instant::now();
-    let poses = [
-        json!([0.6, -1.0, 1.1, 0.3, 0.6, 0.2]),
-        json!([-0.6, -1.3, 1.2, -0.3, 0.9, -0.2]),
-    ];
-    let mut k = 0;
-    let mut stops = Vec::new();
-    while t0.elapsed().as_secs_f64() < run_s {
-        request(&c, "move_j", json!({"target": poses[k % 2], "speed": 0.8})).await?;
-        k += 1;
-        let _ = wait_state(&c, "moving", Duration::from_secs(2)).await;
-        c.until(Duration::from_secs(30), |s| {
-            s.telemetry
-                .as_ref()
-                .filter(|t| t["state"] != "moving")
-                .map(|_| ())
-        })
-        .await;
-        if c.with(|s| s.telemetry.as_ref().map(|t| t["state"] != "enabled"))
-            .unwrap_or(true)
-        {
-            // A stop is a finding, not the end of the bench: count it, say why,
-            // recover as an operator would, and go on.
-            let t = c.with(|s| s.telemetry.clone()).unwrap_or_default();
-            stops.push(format!(
-                "{} after {:.1} s: {}",
-                t["state"],
-                t0.elapsed().as_secs_f64(),
-                t["faults"]
-            ));
-            request(&c, "reset", json!({})).await?;
-            wait_state(&c, "disabled", Duration::from_secs(10)).await?;
-            request(&c, "enable", json!({})).await?;
-            wait_state(&c, "enabled", Duration::from_secs(15)).await?;
-        }
-    }
+    let stops = shuttle(&c, run_s).await?;
     let moved = t0.elapsed().as_secs_f64();
     row(
         rows,
@@ -647,7 +656,265 @@ async fn system_rows(
         reps,
         "≤ 3 cycles (6 ms)",
     );
+    fan_out_rows(quick, &stack, &c, &seen, rows).await?;
     listener.abort();
+    drop(c);
+    tokio::task::block_in_place(|| drop(stack));
+    Ok(())
+}
+
+/// Console WebSocket clients, 1 to 50, each logged in as a browser is, while
+/// the arm moves: the latency from a drive's TPDO1 to the console's telemetry
+/// message that shows it, the rate every client gets, and the master's cycle
+/// health and the console's CPU at each count.
+async fn fan_out_rows(
+    quick: bool,
+    stack: &Stack,
+    c: &Client,
+    seen: &Seen,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
+    let a = &stack.addrs;
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_global(Some(Duration::from_secs(10)))
+        .http_status_as_error(false)
+        .build()
+        .into();
+    let cookie = tokio::task::block_in_place(|| {
+        crate::scenario::client::console_login(&agent, &a.console, "admin", ADMIN_PASSWORD)
+    })?;
+    let counts: &[usize] = if quick { &[1, 10] } else { &[1, 10, 20, 50] };
+    let secs = if quick { 3.0 } else { 15.0 };
+    let console_pid = stack
+        .pids()
+        .into_iter()
+        .find(|(n, _)| *n == "upper-hmi")
+        .map(|(_, p)| p);
+    for &n in counts {
+        let mut browsers = Vec::with_capacity(n);
+        for i in 0..n {
+            match Client::connect_console(&a.console, &cookie).await? {
+                Hello::Welcome(b) => browsers.push(b),
+                Hello::Refused(e) => bail!("the console refused WebSocket {}: {e}", i + 1),
+            }
+        }
+        ensure_enabled(c).await?;
+        for b in &browsers {
+            b.with(|s| {
+                s.recording = Some(Vec::new());
+                s.recording_at.clear();
+            });
+        }
+        let p0 = get_text(&format!("{}/metrics", a.master_http))?;
+        let u0 = console_pid.and_then(proc_usage);
+        let t0 = Instant::now();
+        let stops = shuttle(c, secs).await?;
+        let took = t0.elapsed().as_secs_f64();
+        let p1 = get_text(&format!("{}/metrics", a.master_http))?;
+        let u1 = console_pid.and_then(proc_usage);
+        let recorded: Vec<(Vec<Value>, Vec<Instant>)> = browsers
+            .iter()
+            .map(|b| {
+                b.with(|s| {
+                    (
+                        s.recording.take().unwrap_or_default(),
+                        std::mem::take(&mut s.recording_at),
+                    )
+                })
+            })
+            .collect();
+        drop(browsers);
+        let slowest_hz = recorded
+            .iter()
+            .map(|(m, _)| m.len() as f64 / took)
+            .fold(f64::INFINITY, f64::min);
+        let (msgs, at) = &recorded[0];
+        let lat = sorted(tpdo_to_ws(seen, msgs, at));
+        let d = |name: &str| {
+            metric(&p1, name).unwrap_or(f64::NAN) - metric(&p0, name).unwrap_or(f64::NAN)
+        };
+        let cpu = match (u0, u1) {
+            (Some(u0), Some(u1)) => format!("{:.1} %", 100.0 * (u1.0 - u0.0) / took),
+            _ => "n/a".into(),
+        };
+        row(
+            rows,
+            "console",
+            format!("{n} WebSocket client(s), moving {took:.0} s: TPDO1 → telemetry on the WebSocket ({} samples)", lat.len()),
+            format!(
+                "p50 {:.1} ms, p99 {:.1} ms",
+                pct(&lat, 0.5),
+                pct(&lat, 0.99)
+            ),
+            "p99 ≤ 50 ms",
+        );
+        row(
+            rows,
+            "console",
+            format!("{n} WebSocket client(s): slowest client's rate, master misses, console CPU"),
+            format!(
+                "{slowest_hz:.1} Hz, {:.0} of {:.0} master cycles missed, console {cpu}{}",
+                d("modarm_master_deadline_misses_total"),
+                d("modarm_master_cycles_total"),
+                if stops.is_empty() {
+                    String::new()
+                } else {
+                    format!(", stops: {}", stops.join("; "))
+                }
+            ),
+            "30 Hz each, no master miss",
+        );
+    }
+    Ok(())
+}
+
+/// For each telemetry message that shows joint 1 moving, the time since the
+/// first TPDO1 of node 1 that carried the position it shows, ms.
+///
+/// Telemetry gives the position in rad from motion-ctrl's µrad registers; one
+/// encoder count is 12 µrad, so the count is recovered exactly. While the joint
+/// moves, each count is on the bus once, which makes the match unambiguous.
+fn tpdo_to_ws(seen: &Seen, msgs: &[Value], at: &[Instant]) -> Vec<f64> {
+    let frames = seen.lock().expect("not poisoned");
+    let tpdos: Vec<(Instant, i32)> = frames
+        .iter()
+        .filter(|(_, f)| f.can_id & 0x7FF == 0x181)
+        .filter_map(|(t, f)| {
+            proto::canopen::Tpdo1::decode(f)
+                .ok()
+                .map(|p| (*t, p.position_actual))
+        })
+        .collect();
+    let mut out = Vec::new();
+    for (m, t_ws) in msgs.iter().zip(at) {
+        let j = &m["joints"][0];
+        let (Some(q), Some(dq)) = (j["q"].as_f64(), j["dq"].as_f64()) else {
+            continue;
+        };
+        if dq.abs() < 0.05 {
+            continue;
+        }
+        let counts = proto::canopen::rad_to_counts(q);
+        // The latest frame with that count: an earlier pass of the shuttle
+        // through the same position is not this one.
+        let window = *t_ws - Duration::from_millis(500);
+        if let Some((t_bus, _)) = tpdos
+            .iter()
+            .rev()
+            .filter(|(t, _)| *t <= *t_ws)
+            .take_while(|(t, _)| *t >= window)
+            .find(|(_, c)| (c - counts).abs() <= 1)
+        {
+            out.push(t_ws.duration_since(*t_bus).as_secs_f64() * 1e3);
+        }
+    }
+    out
+}
+
+/// The same cycles at 1 ms (bus and master): a second system, or the reason
+/// it refuses to start (a cycle that does not fit on the bus is refused).
+async fn one_ms_rows(
+    quick: bool,
+    logs: &std::path::Path,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
+    let mut spec = SystemSpec::default();
+    for (k, v) in [
+        ("MODARM_BUS_CYCLE_US", "1000"),
+        ("MODARM_MASTER_CYCLE_US", "1000"),
+    ] {
+        spec.env.insert(k.into(), v.into());
+    }
+    spec.env.insert(
+        "MODARM_WATCHDOG_CYCLES".into(),
+        std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "3".into()),
+    );
+    let stack = match Stack::start(&spec, &logs.join("bench-1ms.log"), 901).await {
+        Ok(s) => s,
+        Err(e) => {
+            let why = format!("{e:#}");
+            let said = std::fs::read_to_string(logs.join("bench-1ms.log"))
+                .unwrap_or_default()
+                .lines()
+                .find(|l| l.contains("of the 1 Mbit/s bus"))
+                .map(|l| l.trim_start_matches("Error: ").to_string());
+            row(
+                rows,
+                "bus cycle 1 ms",
+                "start of a system at 1 ms (bus and master)",
+                format!("refused: {}", said.unwrap_or(why).replace('|', "/")),
+                "runs, or is refused with the computed load",
+            );
+            return Ok(());
+        }
+    };
+    let a = stack.addrs.clone();
+    let c = match Client::connect(&a.master, TOKEN, "operator", None).await? {
+        Hello::Welcome(c) => c,
+        Hello::Refused(e) => bail!("master-pc refused the bench: {e}"),
+    };
+    wait_state(&c, "disabled", Duration::from_secs(20)).await?;
+    request(&c, "enable", json!({})).await?;
+    wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+    let m0 = get_text(&format!("{}/metrics", a.motion_http))?;
+    let p0 = get_text(&format!("{}/metrics", a.master_http))?;
+    let t0 = Instant::now();
+    let stops = shuttle(&c, if quick { 3.0 } else { 30.0 }).await?;
+    let moved = t0.elapsed().as_secs_f64();
+    let m1 = get_text(&format!("{}/metrics", a.motion_http))?;
+    let p1 = get_text(&format!("{}/metrics", a.master_http))?;
+    let d = |a: &str, b: &str, name: &str| {
+        metric(b, name).unwrap_or(f64::NAN) - metric(a, name).unwrap_or(f64::NAN)
+    };
+    let us = |name: &str| match metric(&m1, name) {
+        Some(v) if v.is_finite() => format!("{:.0}", v * 1e6),
+        Some(_) => "> 5000".to_string(),
+        None => "n/a".to_string(),
+    };
+    row(
+        rows,
+        "bus cycle 1 ms",
+        "period jitter p50 / p99 / p99.9 since start",
+        format!(
+            "{} / {} / {} µs",
+            us("modarm_motion_ctrl_period_jitter_p50_seconds"),
+            us("modarm_motion_ctrl_period_jitter_p99_seconds"),
+            us("modarm_motion_ctrl_period_jitter_p999_seconds")
+        ),
+        "p99 ≤ 200 µs",
+    );
+    row(
+        rows,
+        "bus cycle 1 ms",
+        format!(
+            "missed deadlines while moving ({moved:.0} s, {:.0} cycles), bus load",
+            d(&m0, &m1, "modarm_motion_ctrl_cycles_total")
+        ),
+        format!(
+            "{:.0}, load {:.1} %",
+            d(&m0, &m1, "modarm_motion_ctrl_deadline_misses_total"),
+            100.0 * metric(&m1, "modarm_motion_ctrl_bus_load_ratio").unwrap_or(f64::NAN)
+        ),
+        "0, ≤ 70 %",
+    );
+    row(
+        rows,
+        "master cycle 1 ms",
+        format!(
+            "missed deadlines while moving ({:.0} cycles), stops",
+            d(&p0, &p1, "modarm_master_cycles_total")
+        ),
+        format!(
+            "{:.0}, stops: {}",
+            d(&p0, &p1, "modarm_master_deadline_misses_total"),
+            if stops.is_empty() {
+                "none".to_string()
+            } else {
+                stops.join("; ")
+            }
+        ),
+        "0, none",
+    );
     drop(c);
     tokio::task::block_in_place(|| drop(stack));
     Ok(())
@@ -727,6 +994,10 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     let system = runtime.block_on(system_rows(a.quick, &a.logs, &mut rows));
     if let Err(e) = &system {
         eprintln!("bench: the system part stopped early: {e:#}");
+    }
+    let system = system.and_then(|()| runtime.block_on(one_ms_rows(a.quick, &a.logs, &mut rows)));
+    if let Err(e) = &system {
+        eprintln!("bench: the 1 ms part stopped early: {e:#}");
     }
     let commit = std::process::Command::new("git")
         .args(["rev-parse", "--short", "HEAD"])

@@ -37,6 +37,9 @@ fn the_quick_bench_measures_every_figure() {
         "read of the feedback block",
         "enable sent → first RPDO1",
         "estop sent → every drive reports quick stop active (3 of 3)",
+        "1 WebSocket client(s), moving",
+        "10 WebSocket client(s): slowest client's rate",
+        "bus cycle 1 ms",
     ] {
         let line = stdout
             .lines()
@@ -45,6 +48,22 @@ fn the_quick_bench_measures_every_figure() {
         assert!(
             !line.contains("NaN") && !line.contains("n/a"),
             "{figure} has no value: {line}"
+        );
+    }
+    // Every console client got a telemetry stream (its rate is a figure).
+    for l in stdout
+        .lines()
+        .filter(|l| l.contains("slowest client's rate"))
+    {
+        let hz: f64 = l
+            .split('|')
+            .nth(3)
+            .and_then(|v| v.trim().split(' ').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no rate in {l}"));
+        assert!(
+            hz > 1.0,
+            "a console client got no telemetry stream ({hz} Hz): {l}"
         );
     }
     println!("{stdout}");

@@ -13,6 +13,37 @@ use tokio::net::TcpStream;
 use tokio::sync::watch;
 use tokio::time::Instant;
 
+/// Logs in to the console (`POST /api/login`); the `modarm_session=…` cookie.
+/// Blocking: call it outside the runtime's workers (`block_in_place`).
+pub fn console_login(
+    agent: &ureq::Agent,
+    base: &str,
+    user: &str,
+    password: &str,
+) -> anyhow::Result<String> {
+    let url = format!("{}/api/login", base.trim_end_matches('/'));
+    let body = json!({"user": user, "password": password}).to_string();
+    let r = agent
+        .post(&url)
+        .header("content-type", "application/json")
+        .send(body)
+        .with_context(|| format!("POST {url} failed"))?;
+    if r.status() != 200 {
+        bail!(
+            "the console refused the login of {user} ({}): give the right --user and --password (or MODARM_ADMIN_PASSWORD)",
+            r.status()
+        );
+    }
+    Ok(r.headers()
+        .get_all("set-cookie")
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .find(|v| v.starts_with("modarm_session="))
+        .and_then(|v| v.split(';').next())
+        .ok_or_else(|| anyhow!("the console's login set no modarm_session cookie"))?
+        .to_string())
+}
+
 /// What the reader task has seen.
 #[derive(Debug, Default)]
 pub struct Seen {
@@ -24,6 +55,8 @@ pub struct Seen {
     pub events: Vec<Value>,
     /// Telemetry since `record`, when recording.
     pub recording: Option<Vec<Value>>,
+    /// When each recorded message arrived, in step with `recording`.
+    pub recording_at: Vec<std::time::Instant>,
     /// Lines that were not JSON or not a known message.
     pub garbage: Vec<String>,
     /// Why the connection ended, once it has.
@@ -180,6 +213,7 @@ impl Client {
                                     Some("telemetry") => {
                                         if let Some(r) = s.recording.as_mut() {
                                             r.push(m.clone());
+                                            s.recording_at.push(std::time::Instant::now());
                                         }
                                         s.telemetry = Some(m);
                                     }

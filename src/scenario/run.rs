@@ -207,31 +207,9 @@ impl<'a> Runner<'a> {
         if let Some(cookie) = &c.cookie {
             return Ok((c.base.clone(), cookie.clone()));
         }
-        let url = format!("{}/api/login", c.base.trim_end_matches('/'));
-        let body = json!({"user": c.user, "password": c.password}).to_string();
-        let r = tokio::task::block_in_place(|| {
-            self.agent
-                .post(&url)
-                .header("content-type", "application/json")
-                .send(body)
-        })
-        .with_context(|| format!("POST {url} failed"))?;
-        if r.status() != 200 {
-            bail!(
-                "the console refused the login of {} ({}): give the right --user and --password (or MODARM_ADMIN_PASSWORD)",
-                c.user,
-                r.status()
-            );
-        }
-        let cookie = r
-            .headers()
-            .get_all("set-cookie")
-            .iter()
-            .filter_map(|v| v.to_str().ok())
-            .find(|v| v.starts_with("modarm_session="))
-            .and_then(|v| v.split(';').next())
-            .ok_or_else(|| anyhow!("the console's login set no modarm_session cookie"))?
-            .to_string();
+        let cookie = tokio::task::block_in_place(|| {
+            super::client::console_login(&self.agent, &c.base, &c.user, &c.password)
+        })?;
         c.cookie = Some(cookie.clone());
         Ok((c.base.clone(), cookie))
     }
@@ -543,8 +521,10 @@ impl<'a> Runner<'a> {
                 Ok(())
             }
             Step::Record { client } => {
-                self.client(client)?
-                    .with(|s| s.recording = Some(Vec::new()));
+                self.client(client)?.with(|s| {
+                    s.recording = Some(Vec::new());
+                    s.recording_at.clear();
+                });
                 Ok(())
             }
             Step::Measure {
