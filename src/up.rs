@@ -159,21 +159,35 @@ impl Launcher {
         env: &[(String, String)],
         log: Option<&std::path::Path>,
     ) -> anyhow::Result<Running> {
+        self.spawn_in(s, env, log, &[])
+    }
+
+    /// As [`Launcher::spawn_with`], the command run through `prefix` (e.g.
+    /// `ip netns exec NAME`, which execs it in place).
+    pub fn spawn_in(
+        &self,
+        s: &Service,
+        env: &[(String, String)],
+        log: Option<&std::path::Path>,
+        prefix: &[String],
+    ) -> anyhow::Result<Running> {
         // `chrt` and `nice` set the policy before exec, so every thread of
         // the service inherits it.
-        let mut command = match (&self.realtime, &self.niced) {
+        let mut argv: Vec<std::ffi::OsString> = prefix.iter().map(Into::into).collect();
+        match (&self.realtime, &self.niced) {
             (Some(rt), _) if s.name != "upper-hmi" => {
-                let mut c = Command::new("chrt");
-                c.args(rt).arg(&self.exe);
-                c
+                argv.push("chrt".into());
+                argv.extend(rt.iter().map(Into::into));
             }
             (_, Some(nice)) => {
-                let mut c = Command::new("nice");
-                c.args(nice).arg(&self.exe);
-                c
+                argv.push("nice".into());
+                argv.extend(nice.iter().map(Into::into));
             }
-            _ => Command::new(&self.exe),
-        };
+            _ => {}
+        }
+        argv.push(self.exe.clone().into());
+        let mut command = Command::new(&argv[0]);
+        command.args(&argv[1..]);
         if let Some(path) = log {
             let open = || {
                 std::fs::OpenOptions::new()

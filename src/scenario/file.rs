@@ -58,6 +58,11 @@ pub struct SystemSpec {
     /// Extra environment for every service (e.g. `MODARM_WATCHDOG_CYCLES`).
     #[serde(default)]
     pub env: BTreeMap<String, String>,
+    /// Run master-pc in a network namespace of its own, so that `partition`
+    /// steps can cut its Modbus link at the IP level (needs root; skipped
+    /// with the reason where the machine cannot).
+    #[serde(default)]
+    pub netns: bool,
 }
 
 /// A link between two tiers that a fault proxy can sit on.
@@ -140,6 +145,27 @@ pub enum Port {
     MotionHttp,
     /// drive-sim's control API.
     Sim,
+}
+
+/// What a `partition` step does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PartitionAction {
+    /// Drop every packet of the link.
+    Cut,
+    /// Let them through again.
+    Heal,
+}
+
+/// Which door a link comes in by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Via {
+    /// master-pc's NDJSON link.
+    #[default]
+    Master,
+    /// The console's WebSocket, as a logged-in browser.
+    Console,
 }
 
 /// The role a link asks for.
@@ -364,6 +390,12 @@ pub enum Step {
         /// Which.
         tier: Tier,
     },
+    /// Partition the master ↔ motion-ctrl link at the IP level (every packet
+    /// dropped both ways), or heal it; needs `netns = true` in `[system]`.
+    Partition {
+        /// `cut` or `heal`.
+        action: PartitionAction,
+    },
     /// Change what a fault proxy does.
     Proxy {
         /// Which link.
@@ -393,6 +425,10 @@ pub enum Step {
         /// The role the welcome must grant (`operator` or `observer`).
         #[serde(default)]
         granted: Option<String>,
+        /// `master` (master-pc's own link, the default) or `console`: a
+        /// browser's WebSocket on the console, logged in as its administrator.
+        #[serde(default)]
+        via: Via,
     },
     /// Close a link.
     Disconnect {

@@ -7,6 +7,7 @@
 
 pub mod client;
 pub mod file;
+mod netns;
 mod proxy;
 mod run;
 pub mod stack;
@@ -77,8 +78,10 @@ pub struct Outcome {
     pub file: String,
     /// What it proves.
     pub description: String,
-    /// Passed?
+    /// Passed? (A skipped scenario counts as not failed.)
     pub passed: bool,
+    /// Why it was not run, when this machine cannot make its system.
+    pub skipped: Option<String>,
     /// Why not.
     pub failure: Option<String>,
     /// Figures measured.
@@ -143,6 +146,14 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
         eprintln!("scenario: {} ({})", s.name, s.path);
         let t0 = std::time::Instant::now();
         let (result, figures) = runtime.block_on(async {
+            if a.target.is_some() && s.system.netns {
+                return (
+                    Err(anyhow::Error::new(stack::Unavailable(
+                        "it puts master-pc in a network namespace, which only a system the runner starts has; run it without --target".into(),
+                    ))),
+                    Vec::new(),
+                );
+            }
             if let Some(base) = &a.target {
                 let console = run::Console {
                     base: base.trim_end_matches('/').to_string(),
@@ -175,12 +186,21 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
             tokio::task::block_in_place(|| drop(stack));
             (r, figures)
         });
+        let skipped = result.as_ref().err().and_then(|e| {
+            e.chain()
+                .find_map(|c| c.downcast_ref::<stack::Unavailable>())
+                .map(|u| u.0.clone())
+        });
         let o = Outcome {
             name: s.name.clone(),
             file: s.path.clone(),
             description: s.description.trim().to_string(),
-            passed: result.is_ok(),
-            failure: result.err().map(|e| format!("{e:#}")),
+            passed: result.is_ok() || skipped.is_some(),
+            failure: result
+                .err()
+                .filter(|_| skipped.is_none())
+                .map(|e| format!("{e:#}")),
+            skipped,
             figures,
             seconds: t0.elapsed().as_secs_f64(),
             log: log.display().to_string(),
@@ -188,10 +208,15 @@ fn run_all(a: RunArgs) -> anyhow::Result<()> {
         eprintln!(
             "scenario: {} {} in {:.1} s{}",
             o.name,
-            if o.passed { "passed" } else { "FAILED" },
+            match (&o.skipped, o.passed) {
+                (Some(_), _) => "SKIPPED",
+                (None, true) => "passed",
+                (None, false) => "FAILED",
+            },
             o.seconds,
             o.failure
                 .as_ref()
+                .or(o.skipped.as_ref())
                 .map(|f| format!(": {f}"))
                 .unwrap_or_default()
         );
@@ -248,16 +273,25 @@ pub fn table(outcomes: &[Outcome]) -> String {
         out += &format!(
             "{:width$}  {:6}  {:8.1}  {}\n",
             o.name,
-            if o.passed { "pass" } else { "FAIL" },
+            match (&o.skipped, o.passed) {
+                (Some(_), _) => "skip",
+                (None, true) => "pass",
+                (None, false) => "FAIL",
+            },
             o.seconds,
             figures.join("; ")
         );
-        if let Some(f) = &o.failure {
+        if let Some(f) = o.failure.as_ref().or(o.skipped.as_ref()) {
             out += &format!("{:width$}    ↳ {f}\n", "");
         }
     }
-    let passed = outcomes.iter().filter(|o| o.passed).count();
-    out += &format!("{passed} of {} passed\n", outcomes.len());
+    let skipped = outcomes.iter().filter(|o| o.skipped.is_some()).count();
+    let passed = outcomes.iter().filter(|o| o.passed).count() - skipped;
+    out += &format!("{passed} of {} passed", outcomes.len());
+    if skipped > 0 {
+        out += &format!(", {skipped} skipped");
+    }
+    out += "\n";
     out
 }
 
@@ -273,8 +307,9 @@ pub fn junit(outcomes: &[Outcome]) -> String {
     let failures = outcomes.iter().filter(|o| !o.passed).count();
     let total: f64 = outcomes.iter().map(|o| o.seconds).sum();
     let mut x = format!(
-        "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<testsuite name=\"modarm scenarios\" tests=\"{}\" failures=\"{failures}\" time=\"{total:.3}\">\n",
-        outcomes.len()
+        "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<testsuite name=\"modarm scenarios\" tests=\"{}\" failures=\"{failures}\" skipped=\"{}\" time=\"{total:.3}\">\n",
+        outcomes.len(),
+        outcomes.iter().filter(|o| o.skipped.is_some()).count()
     );
     for o in outcomes {
         x += &format!(
@@ -283,6 +318,9 @@ pub fn junit(outcomes: &[Outcome]) -> String {
             xml_escape(&o.name),
             o.seconds
         );
+        if let Some(why) = &o.skipped {
+            x += &format!("    <skipped message=\"{}\"/>\n", xml_escape(why));
+        }
         if let Some(f) = &o.failure {
             x += &format!(
                 "    <failure message=\"{}\">{}</failure>\n",
@@ -313,6 +351,7 @@ mod tests {
             file: "tests/scenarios/x.toml".into(),
             description: String::new(),
             passed,
+            skipped: None,
             failure: (!passed).then(|| "step 2 (wait): not within 1s: state is \"fault\"".into()),
             figures: vec![Figure {
                 name: "deviation".into(),
@@ -333,6 +372,21 @@ mod tests {
         assert!(x.contains("a &lt;b&gt; &amp; c"), "{x}");
         assert!(x.contains("&quot;fault&quot;"), "{x}");
         assert_eq!(x.matches("<failure").count(), 1);
+    }
+
+    #[test]
+    fn a_skipped_scenario_says_why_and_is_not_a_pass_or_a_failure() {
+        let mut o = outcome(true);
+        o.skipped = Some("this machine cannot make network namespaces".into());
+        let t = table(&[o, outcome(true)]);
+        assert!(t.contains("skip"), "{t}");
+        assert!(t.contains("cannot make network namespaces"), "{t}");
+        assert!(t.contains("1 of 2 passed, 1 skipped"), "{t}");
+        let mut o = outcome(true);
+        o.skipped = Some("no netns".into());
+        let x = junit(&[o]);
+        assert!(x.contains("failures=\"0\" skipped=\"1\""), "{x}");
+        assert!(x.contains("<skipped message=\"no netns\"/>"), "{x}");
     }
 
     #[test]

@@ -10,8 +10,8 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::time::Instant;
 
 use super::client::{Client, Hello, Seen};
-use super::file::{Condition, MeasureKind, Scenario, Step, ValueCheck, EXPECT_OK};
-use super::stack::{Stack, TOKEN};
+use super::file::{Condition, MeasureKind, Scenario, Step, ValueCheck, Via, EXPECT_OK};
+use super::stack::{Stack, ADMIN_PASSWORD, TOKEN};
 
 /// One measured figure.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -65,6 +65,8 @@ pub struct Runner<'a> {
     /// When the last step that acted on the system (a request, a fault, a
     /// kill …) did so: what a `wait` with `measure` counts from.
     last_action: Instant,
+    /// The session cookie of the local system's console, once logged in.
+    local_cookie: Option<String>,
 }
 
 /// States that end a wait for anything else.
@@ -85,13 +87,14 @@ impl<'a> Runner<'a> {
                 .build()
                 .into(),
             last_action: Instant::now(),
+            local_cookie: None,
         }
     }
 
     /// Runs every step; the error names the step that failed.
     pub async fn run(&mut self, s: &Scenario) -> anyhow::Result<()> {
         if s.connect_operator {
-            self.connect("op", "operator", None, None)
+            self.connect("op", "operator", None, None, Via::Master)
                 .await?
                 .map_err(|e| anyhow!("the operator link was refused: {e}"))?;
             // The system is up when master-pc has its Modbus link (through a
@@ -150,8 +153,31 @@ impl<'a> Runner<'a> {
         role: &str,
         client_id: Option<&str>,
         token: Option<&str>,
+        via: Via,
     ) -> anyhow::Result<Result<&Client, Value>> {
         let hello = match &self.target {
+            Target::Local(s) if via == Via::Console => {
+                if role != "operator" || client_id.is_some() || token.is_some() {
+                    bail!("a link via the console is a logged-in browser: role, client_id and token are for master-pc's own link");
+                }
+                let base = s.addrs.console.clone();
+                let cookie = match &self.local_cookie {
+                    Some(c) => c.clone(),
+                    None => {
+                        let c = tokio::task::block_in_place(|| {
+                            super::client::console_login(
+                                &self.agent,
+                                &base,
+                                "admin",
+                                ADMIN_PASSWORD,
+                            )
+                        })?;
+                        self.local_cookie = Some(c.clone());
+                        c
+                    }
+                };
+                Client::connect_console(&base, &cookie).await?
+            }
             Target::Local(s) => {
                 let addr = s.addrs.master.clone();
                 Client::connect(&addr, token.unwrap_or(TOKEN), role, client_id).await?
@@ -421,13 +447,14 @@ impl<'a> Runner<'a> {
                 token,
                 expect,
                 granted,
+                via,
             } => {
                 let role = match role {
                     super::file::AskRole::Operator => "operator",
                     super::file::AskRole::Observer => "observer",
                 };
                 match self
-                    .connect(client, role, client_id.as_deref(), token.as_deref())
+                    .connect(client, role, client_id.as_deref(), token.as_deref(), *via)
                     .await?
                 {
                     Ok(c) => {
@@ -453,6 +480,12 @@ impl<'a> Runner<'a> {
                         Ok(())
                     }
                 }
+            }
+            Step::Partition { action } => {
+                let cut = *action == super::file::PartitionAction::Cut;
+                self.stack()?.partition(cut)?;
+                self.last_action = Instant::now();
+                Ok(())
             }
             Step::Disconnect { client } => {
                 self.clients
@@ -1064,6 +1097,7 @@ fn describe(step: &Step) -> String {
         Step::Proxy { link, mode, .. } => format!("proxy {} {mode:?}", link.name()),
         Step::Connect { client, .. } => format!("connect {client}"),
         Step::Disconnect { client } => format!("disconnect {client}"),
+        Step::Partition { action } => format!("partition {action:?}"),
         Step::Bytes { port, .. } => format!("bytes to {port:?}"),
         Step::Modbus {
             function, address, ..

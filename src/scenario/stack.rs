@@ -12,6 +12,7 @@ use anyhow::{bail, Context};
 use clap::Parser;
 
 use super::file::{Port, ProxyLink, ProxyMode, SystemSpec, Tier};
+use super::netns::Netns;
 use super::proxy::Proxy;
 use crate::up::{self, Launcher, Running, Service, UpArgs};
 
@@ -74,7 +75,22 @@ pub struct Stack {
     env: Vec<(String, String)>,
     proxies: HashMap<ProxyLink, Proxy>,
     log: PathBuf,
+    /// master-pc's namespace, when the scenario asks for one; dropped after
+    /// the services are stopped.
+    netns: Option<Netns>,
 }
+
+/// The system cannot be made on this machine: the scenario is skipped, not failed.
+#[derive(Debug)]
+pub struct Unavailable(pub String);
+
+impl std::fmt::Display for Unavailable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Unavailable {}
 
 impl Drop for Stack {
     fn drop(&mut self) {
@@ -102,6 +118,22 @@ impl Stack {
         let mut port = |_: ()| -> anyhow::Result<String> { Ok(free.next().expect("six ports")) };
         let modbus_port = port(())?;
         let master_port = port(())?;
+        let netns = if spec.netns {
+            Some(Netns::create(bus_tag).map_err(|why| {
+                anyhow::Error::new(Unavailable(format!(
+                    "the scenario puts master-pc in a network namespace, which this machine cannot make ({why}); run it as root where `ip netns` and iptables work"
+                )))
+            })?)
+        } else {
+            None
+        };
+        // With master-pc in its namespace, motion-ctrl's Modbus server and the
+        // proxies listen on the host end of the veth pair, and master-pc on
+        // its end; everything else stays on loopback.
+        let (mhost, mip) = match &netns {
+            Some(n) => (n.host_ip.clone(), n.ns_ip.clone()),
+            None => (host.to_string(), host.to_string()),
+        };
         let pid = std::process::id();
         let can = format!(
             "udp://239.255.{}.{}:{}",
@@ -137,13 +169,12 @@ impl Stack {
         let _ = std::fs::remove_dir_all(log.with_extension("hmi-data"));
         let mut proxies = HashMap::new();
         for link in &spec.proxies {
-            let upstream: SocketAddr = match link {
-                ProxyLink::MasterModbus => format!("{host}:{modbus_port}"),
-                ProxyLink::HmiMaster => format!("{host}:{master_port}"),
-            }
-            .parse()
-            .expect("a socket address");
-            let p = Proxy::start(format!("{host}:0").parse().expect("valid"), upstream)
+            let (upstream, listen) = match link {
+                ProxyLink::MasterModbus => (format!("{mhost}:{modbus_port}"), &mhost),
+                ProxyLink::HmiMaster => (format!("{mip}:{master_port}"), &mhost),
+            };
+            let upstream: SocketAddr = upstream.parse().expect("a socket address");
+            let p = Proxy::start(format!("{listen}:0").parse().expect("valid"), upstream)
                 .await
                 .with_context(|| format!("cannot start the {} fault proxy", link.name()))?;
             argv.push(match link {
@@ -158,15 +189,43 @@ impl Stack {
             .up;
         let addrs = Addrs {
             console: format!("http://{host}:{}/", args.hmi_port),
-            master: format!("{host}:{}", args.master_port),
-            master_http: format!("http://{host}:{}", args.master_http_port),
-            modbus: format!("{host}:{}", args.modbus_port),
+            master: format!("{mip}:{}", args.master_port),
+            master_http: format!("http://{mip}:{}", args.master_http_port),
+            modbus: format!("{mhost}:{}", args.modbus_port),
             motion_http: format!("http://{host}:{}", args.motion_http_port),
             sim: format!("http://{host}:{}", args.sim_port),
             can,
         };
         let launcher = Launcher::new(&args, TOKEN.into(), ADMIN_PASSWORD.into())?;
-        let services = up::plan(&args);
+        let mut services = up::plan(&args);
+        if netns.is_some() {
+            // The plan puts every listener on `host`; move the three that
+            // cross the veth pair.
+            let moves = [
+                (
+                    format!("{host}:{}", args.modbus_port),
+                    format!("{mhost}:{}", args.modbus_port),
+                ),
+                (
+                    format!("{host}:{}", args.master_port),
+                    format!("{mip}:{}", args.master_port),
+                ),
+                (
+                    format!("{host}:{}", args.master_http_port),
+                    format!("{mip}:{}", args.master_http_port),
+                ),
+            ];
+            for s in &mut services {
+                for a in s.args.iter_mut() {
+                    if let Some((_, to)) = moves.iter().find(|(from, _)| from == a) {
+                        *a = to.clone();
+                    }
+                }
+                if s.name == "master-pc" {
+                    s.health = format!("http://{mip}:{}/healthz", args.master_http_port);
+                }
+            }
+        }
         // As in the end-to-end tests: this shared VM stalls for tens of
         // milliseconds under load, so the master watchdog gets 25 cycles and
         // the drives' SYNC/RPDO watchdog 100 ms unless the scenario (or the
@@ -197,6 +256,7 @@ impl Stack {
             env,
             proxies,
             log: log.to_path_buf(),
+            netns,
         };
         for i in 0..stack.services.len() {
             stack.start_one(i, args.start_timeout).await?;
@@ -212,9 +272,13 @@ impl Stack {
     }
 
     async fn start_one(&mut self, i: usize, timeout_s: f64) -> anyhow::Result<()> {
-        let mut r = self
-            .launcher
-            .spawn_with(&self.services[i], &self.env, Some(&self.log))?;
+        let prefix = match &self.netns {
+            Some(n) if self.services[i].name == "master-pc" => n.exec_prefix(),
+            _ => Vec::new(),
+        };
+        let mut r =
+            self.launcher
+                .spawn_in(&self.services[i], &self.env, Some(&self.log), &prefix)?;
         let service = &self.services[i];
         let result =
             tokio::task::block_in_place(|| up::wait_healthy(service, &mut r.child, timeout_s));
@@ -281,5 +345,24 @@ impl Stack {
         })?;
         p.set(mode, delay);
         Ok(())
+    }
+
+    /// Partitions (`cut = true`) or heals the master ↔ motion-ctrl link at the IP level.
+    pub fn partition(&self, cut: bool) -> anyhow::Result<()> {
+        let n = self.netns.as_ref().context(
+            "the scenario's master-pc has no network namespace: add netns = true to [system]",
+        )?;
+        if cut {
+            let port: u16 = self
+                .addrs
+                .modbus
+                .rsplit(':')
+                .next()
+                .and_then(|p| p.parse().ok())
+                .context("motion-ctrl's Modbus port")?;
+            n.partition(port)
+        } else {
+            n.heal()
+        }
     }
 }
