@@ -360,6 +360,25 @@ async fn shuttle(c: &Client, secs: f64) -> anyhow::Result<Vec<String>> {
     Ok(stops)
 }
 
+/// A system with the design's watchdogs and collision stop (not the
+/// relaxed test settings of tests/relaxed.env) unless the caller's
+/// environment says otherwise, plus `extra`.
+fn design_spec(extra: &[(&str, &str)]) -> SystemSpec {
+    let mut spec = SystemSpec::default();
+    for (k, design) in [
+        ("MODARM_WATCHDOG_CYCLES", "3"),
+        ("MODARM_SIM_RPDO_TIMEOUT_MS", "20"),
+        ("MODARM_COLLISION_THRESHOLD_NM", "15"),
+    ] {
+        spec.env
+            .insert(k.into(), std::env::var(k).unwrap_or_else(|_| design.into()));
+    }
+    for (k, v) in extra {
+        spec.env.insert((*k).into(), (*v).into());
+    }
+    spec
+}
+
 async fn system_rows(
     quick: bool,
     logs: &std::path::Path,
@@ -368,12 +387,7 @@ async fn system_rows(
     let run_s = if quick { 3.0 } else { 60.0 };
     let reps = if quick { 3 } else { 20 };
     std::fs::create_dir_all(logs)?;
-    // Run against the design's 3-cycle watchdog unless the caller says otherwise.
-    let mut spec = SystemSpec::default();
-    spec.env.insert(
-        "MODARM_WATCHDOG_CYCLES".into(),
-        std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "3".into()),
-    );
+    let spec = design_spec(&[]);
     let stack = Stack::start(&spec, &logs.join("bench-2ms.log"), 900).await?;
     let a = stack.addrs.clone();
     let (seen, listener) = listen(&a.can)?;
@@ -437,8 +451,10 @@ async fn system_rows(
         rows,
         "safety",
         format!(
-            "stops during the {moved:.0} s run (watchdog {} cycles)",
-            spec.env["MODARM_WATCHDOG_CYCLES"]
+            "stops during the {moved:.0} s run (watchdog {} cycles, drives' SYNC/RPDO watchdog {} ms, collision threshold {} N·m)",
+            spec.env["MODARM_WATCHDOG_CYCLES"],
+            spec.env["MODARM_SIM_RPDO_TIMEOUT_MS"],
+            spec.env["MODARM_COLLISION_THRESHOLD_NM"]
         ),
         if stops.is_empty() {
             "none".into()
@@ -818,17 +834,10 @@ async fn one_ms_rows(
     logs: &std::path::Path,
     rows: &mut Vec<Row>,
 ) -> anyhow::Result<()> {
-    let mut spec = SystemSpec::default();
-    for (k, v) in [
+    let spec = design_spec(&[
         ("MODARM_BUS_CYCLE_US", "1000"),
         ("MODARM_MASTER_CYCLE_US", "1000"),
-    ] {
-        spec.env.insert(k.into(), v.into());
-    }
-    spec.env.insert(
-        "MODARM_WATCHDOG_CYCLES".into(),
-        std::env::var("MODARM_WATCHDOG_CYCLES").unwrap_or_else(|_| "3".into()),
-    );
+    ]);
     let stack = match Stack::start(&spec, &logs.join("bench-1ms.log"), 901).await {
         Ok(s) => s,
         Err(e) => {

@@ -13,6 +13,7 @@ fn the_quick_bench_measures_every_figure() {
         // finding and this test is not about.
         .env("MODARM_WATCHDOG_CYCLES", "25")
         .env("MODARM_SIM_RPDO_TIMEOUT_MS", "100")
+        .env("MODARM_COLLISION_THRESHOLD_NM", "off")
         .args([
             "--logs",
             &format!("{}/bench-logs", env!("CARGO_TARGET_TMPDIR")),

@@ -226,27 +226,21 @@ impl Stack {
                 }
             }
         }
-        // As in the end-to-end tests: this shared VM stalls for tens of
-        // milliseconds under load, so the master watchdog gets 25 cycles and
-        // the drives' SYNC/RPDO watchdog 100 ms unless the scenario (or the
-        // caller's environment) says otherwise. `modarm bench` runs with the
-        // design's values.
-        let mut env: Vec<(String, String)> = [
-            ("MODARM_WATCHDOG_CYCLES", "25"),
-            ("MODARM_SIM_RPDO_TIMEOUT_MS", "100"),
-            // joint 2's collision estimate still spikes in free motion on
-            // this VM (open in the master issue): scenarios not about
-            // collisions run without the stop; 04 sets the default.
-            ("MODARM_COLLISION_THRESHOLD_NM", "off"),
-        ]
-        .into_iter()
-        .map(|(k, v)| {
-            (
-                k.to_string(),
-                std::env::var(k).unwrap_or_else(|_| v.to_string()),
-            )
-        })
-        .collect();
+        // The settings the end-to-end tests run with (tests/relaxed.env says
+        // which and why) unless the scenario or the caller's environment
+        // says otherwise. `modarm bench` runs with the design's values.
+        let mut env: Vec<(String, String)> = include_str!("../../tests/relaxed.env")
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty() && !l.starts_with('#'))
+            .filter_map(|l| l.split_once('='))
+            .map(|(k, v)| {
+                (
+                    k.to_string(),
+                    std::env::var(k).unwrap_or_else(|_| v.to_string()),
+                )
+            })
+            .collect();
         env.extend(spec.env.iter().map(|(k, v)| (k.clone(), v.clone())));
         let mut stack = Stack {
             addrs,
