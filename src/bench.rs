@@ -672,10 +672,72 @@ async fn system_rows(
         reps,
         "≤ 3 cycles (6 ms)",
     );
+    collision_rows(reps, &stack, &c, &seen, rows).await?;
     fan_out_rows(quick, &stack, &c, &seen, rows).await?;
     listener.abort();
     drop(c);
     tokio::task::block_in_place(|| drop(stack));
+    Ok(())
+}
+
+/// A 150 N push on the flange mid-move (drive-sim's `POST /api/force`, which
+/// applies it at its next plant step) → the first RPDO1 that commands quick
+/// stop: the collision stop's latency through the whole chain.
+async fn collision_rows(
+    reps: usize,
+    stack: &Stack,
+    c: &Client,
+    seen: &Seen,
+    rows: &mut Vec<Row>,
+) -> anyhow::Result<()> {
+    let agent: ureq::Agent = ureq::Agent::config_builder()
+        .timeout_global(Some(Duration::from_secs(5)))
+        .build()
+        .into();
+    let url = format!("{}/api/force", stack.addrs.sim.trim_end_matches('/'));
+    let push =
+        json!({"link": "flange", "force": [0, 150, 0], "torque": [0, 0, 0], "duration_s": 0.5})
+            .to_string();
+    let mut lat = Vec::new();
+    for i in 0..reps {
+        ensure_enabled(c).await?;
+        let target = if i % 2 == 0 {
+            json!([0.8, -1.0, 1.1, 0.3, 0.6, 0.2])
+        } else {
+            json!([-0.8, -1.3, 1.2, -0.3, 0.9, -0.2])
+        };
+        request(c, "move_j", json!({"target": target, "speed": 0.5})).await?;
+        wait_state(c, "moving", Duration::from_secs(2)).await?;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let t = Instant::now();
+        tokio::task::block_in_place(|| {
+            agent
+                .post(&url)
+                .header("content-type", "application/json")
+                .send(push.as_str())
+        })
+        .context("drive-sim refused the push")?;
+        // Quick stop: controlword bit 1 set, bit 2 clear (CiA 402).
+        let stopped = first_after(seen, t, Duration::from_secs(2), |f| {
+            f.can_id & 0x7FF == 0x201
+                && proto::canopen::Rpdo1::decode(f).is_ok_and(|r| r.controlword & 0x06 == 0x02)
+        });
+        if let Some(at) = stopped {
+            lat.push(at.duration_since(t).as_secs_f64() * 1e3);
+        }
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        let _ = request(c, "reset", json!({})).await;
+        let _ = wait_state(c, "disabled", Duration::from_secs(10)).await;
+        let _ = request(c, "enable", json!({})).await;
+    }
+    ensure_enabled(c).await?;
+    latency_row(
+        rows,
+        "150 N push on the flange mid-move → first RPDO1 commanding quick stop",
+        lat,
+        reps,
+        "≤ 2 master cycles after the threshold crossing",
+    );
     Ok(())
 }
 

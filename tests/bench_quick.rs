@@ -38,6 +38,7 @@ fn the_quick_bench_measures_every_figure() {
         "read of the feedback block",
         "enable sent → first RPDO1",
         "estop sent → every drive reports quick stop active (3 of 3)",
+        "150 N push on the flange mid-move",
         "1 WebSocket client(s), moving",
         "10 WebSocket client(s): slowest client's rate",
         "bus cycle 1 ms",
