@@ -451,7 +451,7 @@ async fn system_rows(
         rows,
         "safety",
         format!(
-            "stops during the {moved:.0} s run (watchdog {} cycles, drives' SYNC/RPDO watchdog {} ms, collision threshold {} N·m)",
+            "stops during the {moved:.0} s run (watchdog {} cycles, drives' SYNC/RPDO watchdog {} ms, collision threshold (N·m) {})",
             spec.env["MODARM_WATCHDOG_CYCLES"],
             spec.env["MODARM_SIM_RPDO_TIMEOUT_MS"],
             spec.env["MODARM_COLLISION_THRESHOLD_NM"]

@@ -10,10 +10,10 @@ fn the_quick_bench_measures_every_figure() {
         .args(["bench", "--quick", "--write", "-"])
         // A check that the bench runs: on this shared VM the design's
         // watchdogs may stop the arm under load, which the bench reports as a
-        // finding and this test is not about.
+        // finding and this test is not about. The collision stop stays on:
+        // the bench measures it.
         .env("MODARM_WATCHDOG_CYCLES", "25")
         .env("MODARM_SIM_RPDO_TIMEOUT_MS", "100")
-        .env("MODARM_COLLISION_THRESHOLD_NM", "off")
         .args([
             "--logs",
             &format!("{}/bench-logs", env!("CARGO_TARGET_TMPDIR")),
