@@ -229,18 +229,7 @@ impl Stack {
         // The settings the end-to-end tests run with (tests/relaxed.env says
         // which and why) unless the scenario or the caller's environment
         // says otherwise. `modarm bench` runs with the design's values.
-        let mut env: Vec<(String, String)> = include_str!("../../tests/relaxed.env")
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty() && !l.starts_with('#'))
-            .filter_map(|l| l.split_once('='))
-            .map(|(k, v)| {
-                (
-                    k.to_string(),
-                    std::env::var(k).unwrap_or_else(|_| v.to_string()),
-                )
-            })
-            .collect();
+        let mut env = crate::relaxed::relaxed_env();
         env.extend(spec.env.iter().map(|(k, v)| (k.clone(), v.clone())));
         let mut stack = Stack {
             addrs,

@@ -19,21 +19,13 @@ pub const ADMIN_PASSWORD: &str = "e2e-admin";
 /// two-core machine are load enough, and the tests measure the system, not the machine.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+#[path = "../../src/relaxed.rs"]
+mod relaxed;
+
 /// The settings the end-to-end tests run with instead of the design's
 /// (tests/relaxed.env says which and why); the caller's environment wins.
 pub fn relaxed_watchdogs() -> Vec<(String, String)> {
-    include_str!("../relaxed.env")
-        .lines()
-        .map(str::trim)
-        .filter(|l| !l.is_empty() && !l.starts_with('#'))
-        .filter_map(|l| l.split_once('='))
-        .map(|(k, v)| {
-            (
-                k.to_string(),
-                std::env::var(k).unwrap_or_else(|_| v.to_string()),
-            )
-        })
-        .collect()
+    relaxed::relaxed_env()
 }
 
 /// A running `modarm up` and the addresses it printed.
