@@ -19,6 +19,15 @@ pub const DEFAULT_THRESHOLD_NM: f64 = 15.0;
 pub const MIN_THRESHOLD_NM: f64 = 2.0;
 /// Time constant of the observer (1/K), s.
 pub const FILTER_S: f64 = 0.025;
+/// Allowance added to a joint's threshold per N·m·s of its generalized
+/// momentum M(q)·q̇, 1/s. The drives latch their encoders at instants that
+/// drift against the bus cycles by a fraction of a cycle when the machine is
+/// loaded (drive-sim's plant thread falls behind and its SYNC clock hunts):
+/// differentiated on the nominal cycle, that reads as an acceleration of
+/// every moving joint, an error of about 3.4 × |p| seen on joint 2 near full
+/// stretch at full speed (M·q̇ ≈ 3.7 N·m·s there). At rest it adds nothing; at
+/// 30 % speed about 3 N·m on the big joints.
+pub const MOMENTUM_MARGIN_PER_S: f64 = 2.0;
 /// Updates in a row over the threshold that make a collision.
 pub const CONFIRM_UPDATES: u8 = 2;
 /// Samples after a stall of every drive's feedback at once that only
@@ -178,6 +187,11 @@ pub struct CollisionDetector {
     /// explains, filtered, N·m. The torque discs sit between gear and link,
     /// so they read M·q̈ + c + g − τ_ext and r tends to −τ_ext.
     residual: [f64; MAX_JOINTS],
+    /// The residual before the last sample was taken in: what a restart
+    /// keeps when the sample after it is found displaced (see below).
+    residual_before: [f64; MAX_JOINTS],
+    /// The generalized momentum M(q)·q̇ at the last update, N·m·s.
+    momentum: [f64; MAX_JOINTS],
     /// The external torque estimate −r, N·m: positive pushes the joint positive.
     tau_ext: [f64; MAX_JOINTS],
     /// The load at the flange the model includes.
@@ -236,6 +250,8 @@ impl CollisionDetector {
         Self {
             thresholds,
             residual: [0.0; MAX_JOINTS],
+            residual_before: [0.0; MAX_JOINTS],
+            momentum: [0.0; MAX_JOINTS],
             tau_ext: [0.0; MAX_JOINTS],
             payload,
             q_prev: [0.0; MAX_JOINTS],
@@ -272,6 +288,11 @@ impl CollisionDetector {
         &self.tau_ext
     }
 
+    /// The generalized momentum M(q)·q̇ at the last update, N·m·s.
+    pub fn momentum(&self) -> &[f64; MAX_JOINTS] {
+        &self.momentum
+    }
+
     /// The load at the flange the model includes.
     pub fn payload(&self) -> Payload {
         self.payload
@@ -292,6 +313,8 @@ impl CollisionDetector {
         self.unreliable_s = 0.0;
         self.over = [0; MAX_JOINTS];
         self.residual = [0.0; MAX_JOINTS];
+        self.residual_before = [0.0; MAX_JOINTS];
+        self.momentum = [0.0; MAX_JOINTS];
         self.tau_ext = [0.0; MAX_JOINTS];
     }
 
@@ -378,6 +401,19 @@ impl CollisionDetector {
             if displaced {
                 self.displaced_total += 1;
                 self.unreliable_why = Unreliable::Displaced;
+                // A sample off its instant by less than the check's margin
+                // passes, and is found out only by the next one, which
+                // departs from the velocity it implied: the last update
+                // carries its error (a momentum jump of M·q̇·(time error)/dt,
+                // which the next update would have taken back). The restart
+                // keeps the estimate from before it instead.
+                for j in 0..n {
+                    self.residual[j] = self.residual_before[j];
+                    self.tau_ext[j] = -self.residual[j];
+                    if self.tau_ext[j].abs() <= self.threshold_at(j) {
+                        self.over[j] = 0;
+                    }
+                }
             }
             // Nothing is differentiated across the gap, so the estimate
             // carries none of its error: no settling after it.
@@ -458,6 +494,8 @@ impl CollisionDetector {
         let mut hit = None;
         let settling = self.settle > 0;
         self.settle = self.settle.saturating_sub(1);
+        self.residual_before = self.residual;
+        self.momentum = p;
         for j in 0..n {
             let mdot_dq = (p[j] - p_before[j]) / dt;
             let beta = bias[j] - mdot_dq;
@@ -473,7 +511,7 @@ impl CollisionDetector {
             // a single sample's error (one feedback block off by a fraction
             // of a cycle) is not taken for a collision; a push is, one cycle
             // after it crossed.
-            let over = self.tau_ext[j].abs() > self.thresholds[j];
+            let over = self.tau_ext[j].abs() > self.threshold_at(j);
             let same_way = before * self.tau_ext[j] > 0.0;
             self.over[j] = if !over {
                 0
@@ -491,11 +529,17 @@ impl CollisionDetector {
                 hit = Some(Verdict::Collision(Collision {
                     joint: j,
                     torque: self.tau_ext[j],
-                    threshold: self.thresholds[j],
+                    threshold: self.threshold_at(j),
                 }));
             }
         }
         hit
+    }
+
+    /// Joint `j`'s threshold now: its setting plus the allowance for its
+    /// momentum ([`MOMENTUM_MARGIN_PER_S`]).
+    fn threshold_at(&self, j: usize) -> f64 {
+        self.thresholds[j] + MOMENTUM_MARGIN_PER_S * self.momentum[j].abs()
     }
 
     /// Starts the observer afresh from the next sample taken in, keeping
@@ -579,6 +623,7 @@ impl CollisionDetector {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
 
@@ -692,7 +737,9 @@ mod tests {
         assert!(c.torque > c.threshold);
         // 30 N·m crosses 15 N·m after ln 2 time constants (about 17 ms,
         // 9 cycles), and the collision is the next update.
-        assert!((505..=514).contains(&k), "{k}");
+        // The threshold grows with the joint's momentum (MOMENTUM_MARGIN_PER_S):
+        // a few cycles more to cross it while the joint moves.
+        assert!((505..=518).contains(&k), "{k}");
     }
 
     #[test]
@@ -838,7 +885,7 @@ mod tests {
         let (k, v) = hit.expect("detected");
         assert!(matches!(v, Verdict::Collision(c) if c.joint == 1), "{v:?}");
         assert!(d.restarts() >= 1);
-        assert!((505..=520).contains(&k), "{k}");
+        assert!((505..=526).contains(&k), "{k}");
     }
 
     #[test]
@@ -867,5 +914,104 @@ mod tests {
             assert_eq!(d.update(&a, &q, &tau, DT), None, "cycle {k}");
         }
         assert!(d.tau_ext()[1].abs() < 1.5, "{}", d.tau_ext()[1]);
+    }
+
+    #[test]
+    fn a_recorded_full_speed_move_to_full_stretch_is_no_collision() {
+        // Joint 2 to its −180° limit at full speed, recorded from the real
+        // services on the loaded VM: the drives' sample instants drift
+        // against the bus cycles there (see MOMENTUM_MARGIN_PER_S), which
+        // holds joint 2's estimate near −10 N·m at full speed, and near the
+        // end one block is sampled 0.7 of a cycle late yet inside the
+        // displaced check's margin (a one-update spike to 17 N·m, taken
+        // back by the restart after the next block). Neither is a collision.
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let mut last: Option<u16> = None;
+        let mut worst = [0.0f64; 6];
+        let mut margin = f64::INFINITY;
+        let text = include_str!("../tests/data/table1_row4_to_row1_full_speed.txt");
+        for line in text.lines().filter(|l| !l.starts_with('#')) {
+            let v: Vec<f64> = line.split(' ').map(|x| x.parse().unwrap()).collect();
+            let cycle = v[0] as u16;
+            let steps = last.map_or(1, |l| cycle.wrapping_sub(l));
+            last = Some(cycle);
+            if steps == 0 {
+                continue;
+            }
+            let q: [f64; 6] = std::array::from_fn(|j| v[2 + j]);
+            let tau: [f64; 6] = std::array::from_fn(|j| v[8 + j]);
+            let hit = d.update(&a, &q, &tau, DT * f64::from(steps));
+            assert!(
+                !matches!(hit, Some(Verdict::Collision(_))),
+                "{line}: {hit:?}"
+            );
+            if v[1] == 1.0 {
+                for j in 0..6 {
+                    worst[j] = worst[j].max(d.tau_ext()[j].abs());
+                    margin = margin.min(d.threshold_at(j) - d.tau_ext()[j].abs());
+                }
+            }
+        }
+        println!("max |tau_ext| {worst:?}, least margin to the threshold {margin:.2} N·m");
+        assert!(
+            worst[1] > 5.0,
+            "the recording moves joint 2 hard: {worst:?}"
+        );
+    }
+
+    #[test]
+    fn a_sample_off_its_instant_within_the_check_s_margin_leaves_no_estimate_behind() {
+        // A slow motion (0.1 rad/s): one block sampled 0.7 of a cycle late
+        // passes the displaced check (its deviation is inside the encoder
+        // ripple floor), the next, on time, is found displaced. The restart
+        // must not keep what the late block put into the estimate (a jump of
+        // K·M·q̇·0.7 that the next update would have taken back).
+        let a = arm();
+        let mut d = CollisionDetector::new(thresholds(&a, 15.0), a.payload());
+        let at = |t: f64| -> ([f64; 6], [f64; 6]) {
+            let mut q = [0.0; 6];
+            let mut dq = [0.0; 6];
+            let mut ddq = [0.0; 6];
+            for j in 0..6 {
+                // 0.1 rad/s at the late block (t = 0.6 s).
+                let w = 2.0 * (t - 0.6);
+                q[j] = Q[j] + 0.05 * w.sin();
+                dq[j] = 0.1 * w.cos();
+                ddq[j] = -0.2 * w.sin();
+            }
+            let mut tau = [0.0; 6];
+            a.rnea_into(&q, &dq, &ddq, &a.payload(), GRAVITY, &mut tau);
+            for j in 0..6 {
+                tau[j] -= a.joints()[j].armature * ddq[j];
+            }
+            (q, tau)
+        };
+        for k in 0..300 {
+            let (q, tau) = at(k as f64 * DT);
+            assert_eq!(d.update(&a, &q, &tau, DT), None);
+        }
+        let before = *d.tau_ext();
+        let (q, tau) = at(300.7 * DT);
+        d.update(&a, &q, &tau, DT);
+        let jump = (0..6)
+            .map(|j| (d.tau_ext()[j] - before[j]).abs())
+            .fold(0.0, f64::max);
+        assert!(jump > 1.0, "the late block was not taken in: {jump}");
+        let displaced = d.displaced_samples();
+        for k in 301..304 {
+            let (q, tau) = at(k as f64 * DT);
+            d.update(&a, &q, &tau, DT);
+        }
+        assert_eq!(d.displaced_samples(), displaced + 1);
+        for j in 0..6 {
+            assert!(
+                (d.tau_ext()[j] - before[j]).abs() < 0.3,
+                "joint {}: {} before the late block, {} after",
+                j + 1,
+                before[j],
+                d.tau_ext()[j]
+            );
+        }
     }
 }

@@ -13,6 +13,7 @@ use serde_json::{json, Value};
 
 use crate::cartesian::{LineMotion, LinePlan};
 use crate::collision::{CollisionDetector, Verdict};
+use crate::force_mode::{ForceSnapshot, ModeRequest, Modes};
 use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
 use crate::supervisor::{state_name, Cause, Op, Supervisor, Transition};
@@ -122,6 +123,8 @@ pub enum ControlOp {
     SetSpeedOverride(f64),
     /// The load at the flange the model (the external torque observer) uses.
     SetPayload(Payload),
+    /// Hand guiding, force control or back to position control (checked).
+    SetMode(ModeRequest),
 }
 
 /// How the controller answered a command.
@@ -164,6 +167,8 @@ pub struct Snapshot {
     pub tau_ext: [f64; MAX_JOINTS],
     /// The position the planner holds (where the next motion starts).
     pub hold: [f64; MAX_JOINTS],
+    /// The control mode and the estimated flange wrench.
+    pub force: ForceSnapshot,
 }
 
 /// A running motion other than a joint move.
@@ -212,6 +217,8 @@ pub struct Controller {
     setpoint: Setpoint,
     /// The setpoints the next transaction writes.
     setpoints: Setpoints,
+    /// The flange wrench estimate and hand guiding or force control.
+    modes: Modes,
 }
 
 impl Controller {
@@ -245,6 +252,7 @@ impl Controller {
                 joint_count: dof as u16,
                 ..Default::default()
             },
+            modes: Modes::new(),
         }
     }
 
@@ -298,6 +306,7 @@ impl Controller {
                 self.feedback = None;
                 self.bus_cycle = None;
                 self.collision.reset();
+                self.modes.forget();
                 self.exceptions = 0;
                 self.supervisor.link_down();
             }
@@ -324,7 +333,14 @@ impl Controller {
                     dt * f64::from(steps.min(OBSERVER_GAP_CYCLES)),
                 )
             };
+            self.modes
+                .estimate(&self.assembly, &self.measured.q, self.collision.tau_ext());
             let position_mode = self.supervisor.cyclic();
+            // In hand guiding and force control the external torque is the
+            // guiding hand or the regulated contact: the modes' force
+            // ceilings and speed caps stand in for the collision stop there.
+            let guided = self.modes.is_active();
+            let hit = hit.filter(|v| !(guided && matches!(v, Verdict::Collision(_))));
             match hit.filter(|_| position_mode) {
                 Some(Verdict::Collision(c)) => {
                     self.supervisor.protective_stop(Cause::Collision {
@@ -348,6 +364,7 @@ impl Controller {
             // Until the drives follow setpoints, the target is where the arm
             // is, so that switching to cyclic position mode moves nothing.
             self.cartesian = None;
+            self.modes.end();
             self.planner.hold_at(&self.measured.q[..n]);
             self.setpoint.q = self.measured.q;
             self.setpoint.dq = [0.0; MAX_JOINTS];
@@ -377,6 +394,18 @@ impl Controller {
     /// Advances the running motion by one cycle. No allocation.
     fn step_motion(&mut self, dt: f64) {
         let n = self.dof;
+        if self.modes.is_active() {
+            if let Err(end) = self.modes.step(&self.assembly, dt, &mut self.setpoint) {
+                self.modes.end();
+                self.planner.hold_at(&self.setpoint.q[..n]);
+                if end.is_stop() {
+                    self.supervisor.protective_stop(Cause::ModeEnded(end));
+                } else {
+                    self.supervisor.mode_ended(Cause::ModeEnded(end));
+                }
+            }
+            return;
+        }
         match &mut self.cartesian {
             None => {
                 if let Some(f) = self.planner.step(dt, &mut self.setpoint) {
@@ -449,6 +478,10 @@ impl Controller {
                 done(self)
             }
             ControlOp::Stop => {
+                if self.modes.is_active() {
+                    self.end_mode(Cause::Command(Op::Stop));
+                    return done(self);
+                }
                 match &mut self.cartesian {
                     Some(Cartesian::Line(m)) => m.stop(),
                     Some(Cartesian::Jog(m)) => m.stop(),
@@ -460,10 +493,10 @@ impl Controller {
                 done(self)
             }
             ControlOp::SetPayload(p) => {
-                if self.planner.is_moving() || self.cartesian.is_some() {
+                if self.planner.is_moving() || self.cartesian.is_some() || self.modes.is_active() {
                     return Err(ErrorBody::new(
                         ErrorCode::Busy,
-                        "a motion is running; set the payload while the arm stands (wait or send stop)",
+                        "a motion or mode is running; set the payload while the arm stands in position mode (wait or send stop)",
                     ));
                 }
                 self.collision.set_payload(p);
@@ -485,7 +518,65 @@ impl Controller {
             ControlOp::MoveP(m) => self.start_move(Op::MoveP, &m.target, m.speed),
             ControlOp::MoveL(plan) => self.start_line(*plan),
             ControlOp::Jog(j) => self.jog(&j),
+            ControlOp::SetMode(m) => self.set_mode(m),
         }
+    }
+
+    /// Ends hand guiding or force control where the setpoint is; the arm holds, enabled.
+    fn end_mode(&mut self, cause: Cause) {
+        self.modes.end();
+        self.setpoint.dq = [0.0; MAX_JOINTS];
+        self.planner.hold_at(&self.setpoint.q[..self.dof]);
+        self.supervisor.mode_ended(cause);
+    }
+
+    fn set_mode(&mut self, m: ModeRequest) -> Result<Reply, ErrorBody> {
+        let reply = |s: &Self| {
+            Ok(Reply::Done(json!({
+                "mode": m.mode(),
+                "state": state_name(s.state()),
+                "params": m.params_json(),
+            })))
+        };
+        if m == ModeRequest::Position {
+            if self.modes.is_active() {
+                self.end_mode(Cause::Command(Op::SetMode));
+            } else {
+                // Position control is what runs outside the modes: nothing to
+                // change, but say so where it cannot hold.
+                match self.state() {
+                    OperatorState::Enabled | OperatorState::Moving => {}
+                    _ => self.supervisor.may_move()?,
+                }
+            }
+            return reply(self);
+        }
+        if self.modes.is_active() {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                format!(
+                    "the arm is in {}; send set_mode {{\"mode\":\"position\"}} first, then the new mode",
+                    state_name(self.state())
+                ),
+            ));
+        }
+        self.supervisor.may_move()?;
+        if self.planner.is_moving() || self.cartesian.is_some() {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                "a motion is running; wait for it to finish or send stop",
+            ));
+        }
+        // The mode starts where the arm is held, at rest.
+        let n = self.dof;
+        self.setpoint.q[..n].copy_from_slice(self.planner.hold());
+        self.setpoint.dq = [0.0; MAX_JOINTS];
+        self.modes.begin(&self.assembly, &m, &self.setpoint);
+        self.supervisor.begin_mode(match m {
+            ModeRequest::HandGuide(_) => OperatorState::HandGuiding,
+            _ => OperatorState::ForceControl,
+        });
+        reply(self)
     }
 
     fn start_line(&mut self, plan: LinePlan) -> Result<Reply, ErrorBody> {
@@ -567,6 +658,7 @@ impl Controller {
                 h[..self.dof].copy_from_slice(self.planner.hold());
                 h
             },
+            force: self.modes.snapshot(),
         }
     }
 }

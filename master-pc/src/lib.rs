@@ -13,6 +13,7 @@ pub mod cartesian;
 pub mod collision;
 pub mod controller;
 pub mod cycle;
+pub mod force_mode;
 pub mod framing;
 pub mod http;
 pub mod jog;

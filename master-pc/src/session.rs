@@ -551,10 +551,13 @@ impl Ctx {
                 Ok(payload) => ControlOp::SetPayload(payload),
                 Err(e) => return Some(Err(e)),
             },
-            Command::RunProgram(_)
-            | Command::PauseProgram
-            | Command::ResumeProgram
-            | Command::SetMode(_) => return Some(Err(not_available(&req.op))),
+            Command::SetMode(m) => match crate::force_mode::parse(&m) {
+                Ok(m) => ControlOp::SetMode(m),
+                Err(e) => return Some(Err(e)),
+            },
+            Command::RunProgram(_) | Command::PauseProgram | Command::ResumeProgram => {
+                return Some(Err(not_available(&req.op)))
+            }
         };
         match control(&self.shared, op).await {
             Ok(Reply::Done(v)) => Some(Ok(v)),

@@ -45,6 +45,8 @@ pub enum Op {
     MoveP,
     /// `jog`.
     Jog,
+    /// `set_mode`.
+    SetMode,
 }
 
 impl Op {
@@ -62,6 +64,7 @@ impl Op {
             Op::MoveL => "move_l",
             Op::MoveP => "move_p",
             Op::Jog => "jog",
+            Op::SetMode => "set_mode",
         }
     }
 }
@@ -127,6 +130,9 @@ pub enum Cause {
     },
     /// A jog came to rest, and why.
     JogEnded(JogEnd),
+    /// Hand guiding or force control ended by itself (a limit, a
+    /// singularity, its travel) or stopped the arm (a force ceiling).
+    ModeEnded(crate::force_mode::ModeEnd),
 }
 
 /// A readable name for a CiA 301 EMCY code used by the drives.
@@ -214,6 +220,7 @@ impl fmt::Display for Cause {
                 f64::from(at_um) * 1e-3
             ),
             Cause::JogEnded(end) => write!(f, "{end}"),
+            Cause::ModeEnded(end) => write!(f, "{end}"),
             Cause::ModbusException(code) => write!(
                 f,
                 "motion-ctrl refused the cycle's setpoints with Modbus exception {code:02}; check the register map and send reset"
@@ -297,7 +304,13 @@ impl Supervisor {
 
     /// Whether setpoints are streamed in cyclic position mode.
     pub fn cyclic(&self) -> bool {
-        matches!(self.state, OperatorState::Enabled | OperatorState::Moving)
+        matches!(
+            self.state,
+            OperatorState::Enabled
+                | OperatorState::Moving
+                | OperatorState::HandGuiding
+                | OperatorState::ForceControl
+        )
     }
 
     /// The transitions recorded since the last drain, oldest first.
@@ -386,7 +399,10 @@ impl Supervisor {
             }
         }
         match self.state {
-            OperatorState::Enabled | OperatorState::Moving => {
+            OperatorState::Enabled
+            | OperatorState::Moving
+            | OperatorState::HandGuiding
+            | OperatorState::ForceControl => {
                 if let Some((joint, state)) = first_not_enabled(fb, dof) {
                     self.go(
                         OperatorState::Fault,
@@ -423,6 +439,23 @@ impl Supervisor {
         }
     }
 
+    /// Hand guiding or force control starts (`to` is its state) from `enabled`.
+    pub fn begin_mode(&mut self, to: OperatorState) {
+        if self.state == OperatorState::Enabled {
+            self.go(to, Cause::Command(Op::SetMode));
+        }
+    }
+
+    /// Hand guiding or force control ended; the arm holds, enabled.
+    pub fn mode_ended(&mut self, cause: Cause) {
+        if matches!(
+            self.state,
+            OperatorState::HandGuiding | OperatorState::ForceControl
+        ) {
+            self.go(OperatorState::Enabled, cause);
+        }
+    }
+
     /// The running motion came to rest.
     pub fn motion_ended(&mut self, cause: Cause) {
         if self.state == OperatorState::Moving {
@@ -437,6 +470,13 @@ impl Supervisor {
             OperatorState::Moving => Err(ErrorBody::new(
                 ErrorCode::Busy,
                 "a motion is running; wait for it to finish or send stop",
+            )),
+            OperatorState::HandGuiding | OperatorState::ForceControl => Err(ErrorBody::new(
+                ErrorCode::Busy,
+                format!(
+                    "the arm is in {}; send set_mode {{\"mode\":\"position\"}} or stop first",
+                    state_name(self.state)
+                ),
             )),
             OperatorState::Disabled => Err(ErrorBody::new(
                 ErrorCode::NotEnabled,
@@ -482,7 +522,10 @@ impl Supervisor {
                     self.enable_requested = true;
                     Ok(false)
                 }
-                OperatorState::Enabled | OperatorState::Moving => Ok(true),
+                OperatorState::Enabled
+                | OperatorState::Moving
+                | OperatorState::HandGuiding
+                | OperatorState::ForceControl => Ok(true),
                 OperatorState::Disconnected => Err(unavailable()),
                 _ => Err(self.refused_while_stopped()),
             },
@@ -519,7 +562,9 @@ impl Supervisor {
                 OperatorState::Disconnected => Err(unavailable()),
                 _ => Ok(true),
             },
-            Op::Stop | Op::Home | Op::MoveJ | Op::MoveL | Op::MoveP | Op::Jog => Ok(true),
+            Op::Stop | Op::Home | Op::MoveJ | Op::MoveL | Op::MoveP | Op::Jog | Op::SetMode => {
+                Ok(true)
+            }
         }
     }
 

@@ -4,7 +4,8 @@ use kinematics::{rpy_from_rotation, Assembly, JointKind};
 use nalgebra::Rotation3;
 use proto::canopen::Statusword;
 use proto::hmi::{
-    AssemblyInfo, BusTelemetry, JointInfo, JointTelemetry, OperatorState, TcpPose, Telemetry,
+    AssemblyInfo, BusTelemetry, ForceTelemetry, JointInfo, JointTelemetry, OperatorState, TcpPose,
+    Telemetry,
 };
 use proto::modbus::MAX_JOINTS;
 
@@ -124,7 +125,15 @@ pub fn telemetry(seq: u64, s: &Snapshot, a: &Assembly) -> Telemetry {
             master_misses: s.misses,
         }),
         program: None,
-        force: None,
+        force: Some(ForceTelemetry {
+            mode: s.force.mode,
+            wrench: if s.feedback.is_some() {
+                s.force.wrench
+            } else {
+                [0.0; 6]
+            },
+            setpoint_n: s.force.setpoint_n,
+        }),
     }
 }
 
