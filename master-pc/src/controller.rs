@@ -954,4 +954,89 @@ mod tests {
         assert!(!sp.command.has(CommandWord::ENABLE));
         assert!(c.snapshot().link_up);
     }
+
+    #[test]
+    fn set_mode_runs_from_enabled_only_and_stop_ends_it_holding() {
+        use crate::force_mode::parse;
+        use proto::hmi::{ControlMode, SetMode};
+        let q = [0.0, -0.305_67, 0.632_32, 0.0, 2.814_95, 0.0];
+        let mode = |m: ControlMode| {
+            ControlOp::SetMode(
+                parse(&SetMode {
+                    mode: m,
+                    params: Value::Null,
+                })
+                .unwrap(),
+            )
+        };
+        // Disabled: not_enabled, nothing changes.
+        let mut c = controller();
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, &q)),
+            DT,
+        );
+        let e = c.command(mode(ControlMode::HandGuide)).unwrap_err();
+        assert_eq!(e.code, ErrorCode::NotEnabled);
+        let mut c = enabled_at(&q);
+        let Reply::Done(v) = c.command(mode(ControlMode::HandGuide)).unwrap() else {
+            panic!()
+        };
+        assert_eq!(v["mode"], "hand_guide");
+        assert_eq!(v["params"]["virtual_mass_kg"], 10.0);
+        assert_eq!(c.state(), OperatorState::HandGuiding);
+        assert_eq!(c.snapshot().force.mode, ControlMode::HandGuide);
+        // Busy for another mode and for motion; the arm stands unpushed.
+        assert_eq!(
+            c.command(mode(ControlMode::Force)).unwrap_err().code,
+            ErrorCode::Busy
+        );
+        assert_eq!(
+            c.command(ControlOp::Home).unwrap_err().code,
+            ErrorCode::Busy
+        );
+        for _ in 0..50 {
+            let sp = *c.setpoints();
+            c.update(
+                LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &q)),
+                DT,
+            );
+        }
+        assert_eq!(c.state(), OperatorState::HandGuiding);
+        for j in 0..6 {
+            assert!((proto::modbus::from_micro(c.setpoints().target[j]) - q[j]).abs() < 1e-5);
+        }
+        c.command(ControlOp::Stop).unwrap();
+        assert_eq!(c.state(), OperatorState::Enabled);
+        assert_eq!(c.snapshot().force.mode, ControlMode::Position);
+        // Force mode, ended by set_mode position.
+        c.command(mode(ControlMode::Force)).unwrap();
+        assert_eq!(c.state(), OperatorState::ForceControl);
+        assert_eq!(c.snapshot().force.setpoint_n, Some(20.0));
+        let Reply::Done(v) = c.command(mode(ControlMode::Position)).unwrap() else {
+            panic!()
+        };
+        assert_eq!(v["state"], "enabled");
+        // A mode does not outlive an emergency stop.
+        c.command(mode(ControlMode::HandGuide)).unwrap();
+        c.command(ControlOp::Estop).unwrap();
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::QuickStopActive, &q)),
+            DT,
+        );
+        assert_eq!(c.state(), OperatorState::EmergencyStop);
+        assert_eq!(c.snapshot().force.mode, ControlMode::Position);
+        // While moving: busy.
+        let mut c = enabled_at(&q);
+        c.command(ControlOp::MoveJ(MoveJ {
+            target: vec![0.2, -0.3, 0.6, 0.0, 2.8, 0.0],
+            speed: None,
+        }))
+        .unwrap();
+        assert_eq!(
+            c.command(mode(ControlMode::HandGuide)).unwrap_err().code,
+            ErrorCode::Busy
+        );
+    }
 }
