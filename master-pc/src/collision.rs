@@ -242,6 +242,9 @@ pub struct CollisionDetector {
     /// Updates left before a crossing counts again after the feedback's
     /// timing was disturbed (a sample left out or a restart).
     settle: u8,
+    /// Whether the last update took its sample in undisturbed (no restart,
+    /// no sample left out, not settling after one).
+    steady: bool,
 }
 
 impl CollisionDetector {
@@ -275,6 +278,7 @@ impl CollisionDetector {
             tau_seen: [f64::NAN; MAX_JOINTS],
             over: [0; MAX_JOINTS],
             settle: 0,
+            steady: false,
         }
     }
 
@@ -291,6 +295,13 @@ impl CollisionDetector {
     /// The generalized momentum M(q)·q̇ at the last update, N·m·s.
     pub fn momentum(&self) -> &[f64; MAX_JOINTS] {
         &self.momentum
+    }
+
+    /// Whether the last update took its sample in undisturbed: no restart,
+    /// no sample left out and not settling after one. The modes hold their
+    /// wrench estimate otherwise.
+    pub fn steady(&self) -> bool {
+        self.steady
     }
 
     /// The load at the flange the model includes.
@@ -340,6 +351,7 @@ impl CollisionDetector {
     /// needs the velocity but no acceleration.
     pub fn update(&mut self, a: &Assembly, q: &[f64], tau: &[f64], dt: f64) -> Option<Verdict> {
         let n = a.dof();
+        self.steady = false;
         let fresh_start = self.samples == 0;
         if fresh_start {
             self.q_prev[..n].copy_from_slice(&q[..n]);
@@ -494,6 +506,7 @@ impl CollisionDetector {
         let mut hit = None;
         let settling = self.settle > 0;
         self.settle = self.settle.saturating_sub(1);
+        self.steady = !settling;
         self.residual_before = self.residual;
         self.momentum = p;
         for j in 0..n {

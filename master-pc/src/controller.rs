@@ -333,8 +333,13 @@ impl Controller {
                     dt * f64::from(steps.min(OBSERVER_GAP_CYCLES)),
                 )
             };
-            self.modes
-                .estimate(&self.assembly, &self.measured.q, self.collision.tau_ext());
+            self.modes.estimate(
+                &self.assembly,
+                &self.measured.q,
+                self.collision.tau_ext(),
+                self.collision.steady(),
+                dt,
+            );
             let position_mode = self.supervisor.cyclic();
             // In hand guiding and force control the external torque is the
             // guiding hand or the regulated contact: the modes' force

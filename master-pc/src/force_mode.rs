@@ -36,6 +36,11 @@ pub const WRENCH_DAMPING: f64 = 0.003;
 pub const LOOKAHEAD_S: f64 = 0.1;
 /// Highest flange speed any mode allows, m/s (ISO 10218's reduced speed).
 pub const MAX_MODE_SPEED_M_S: f64 = 0.25;
+/// Time constant of the low pass hand guiding reads the wrench through, s:
+/// a single-update error of the observer (tens of newtons at the flange
+/// for a cycle on a loaded machine) moves the virtual mass next to nothing,
+/// while a hand's push, rising over a tenth of a second, passes.
+pub const GUIDE_FILTER_S: f64 = 0.03;
 /// Residual of the cycle's IK beyond which the mode's pose counts as lost, m (rad).
 const LOST_TOLERANCE: f64 = 1e-5;
 
@@ -437,6 +442,8 @@ pub struct Modes {
     wrench: Vector6<f64>,
     /// Tool z at the measured pose, base frame.
     tool_z: Vector3<f64>,
+    /// The wrench low-passed for hand guiding.
+    guide_wrench: Vector6<f64>,
 }
 
 impl Default for Modes {
@@ -493,6 +500,7 @@ impl Modes {
             active: None,
             wrench: Vector6::zeros(),
             tool_z: Vector3::z(),
+            guide_wrench: Vector6::zeros(),
         }
     }
 
@@ -516,22 +524,39 @@ impl Modes {
     }
 
     /// Updates the wrench estimate from the external joint torques at the
-    /// measured positions `q`. No allocation.
-    pub fn estimate(&mut self, a: &Assembly, q: &[f64], tau_ext: &[f64; MAX_JOINTS]) {
+    /// measured positions `q`, `dt` after the last; `steady` says the
+    /// observer took its sample in undisturbed. After a disturbed sample the
+    /// estimate carries its error for a few updates (a collision waits for
+    /// it to settle, see the collision module): the wrench holds its last
+    /// value meanwhile. Hand guiding reads it through a [`GUIDE_FILTER_S`]
+    /// low pass on top. No allocation.
+    pub fn estimate(
+        &mut self,
+        a: &Assembly,
+        q: &[f64],
+        tau_ext: &[f64; MAX_JOINTS],
+        steady: bool,
+        dt: f64,
+    ) {
         let n = a.dof();
         let now = Pose::at(a, &q[..n]);
-        let mut jac = StackJacobian::zeros();
-        jacobian_into(a, &q[..n], &now, &mut jac);
-        self.wrench = wrench_from(&jac, tau_ext, n);
         self.tool_z = now.r.column(2).into_owned();
-        if !self.wrench.iter().all(|v| v.is_finite()) {
-            self.wrench = Vector6::zeros();
+        if steady {
+            let mut jac = StackJacobian::zeros();
+            jacobian_into(a, &q[..n], &now, &mut jac);
+            let w = wrench_from(&jac, tau_ext, n);
+            if w.iter().all(|v| v.is_finite()) {
+                self.wrench = w;
+            }
         }
+        let share = (dt / GUIDE_FILTER_S).min(1.0);
+        self.guide_wrench += (self.wrench - self.guide_wrench) * share;
     }
 
     /// Forgets the wrench (no feedback).
     pub fn forget(&mut self) {
         self.wrench = Vector6::zeros();
+        self.guide_wrench = Vector6::zeros();
     }
 
     /// Starts `req` (not `Position`) from the setpoint `from`.
@@ -600,8 +625,14 @@ impl Modes {
             None => return Ok(()),
             Some(Active::HandGuide(h)) => {
                 let p = &h.params;
-                let f = dead_band(force, p.deadband_n);
-                let m = dead_band(moment, p.deadband_nm);
+                let f = dead_band(
+                    self.guide_wrench.fixed_rows::<3>(0).into_owned(),
+                    p.deadband_n,
+                );
+                let m = dead_band(
+                    self.guide_wrench.fixed_rows::<3>(3).into_owned(),
+                    p.deadband_nm,
+                );
                 h.v += (f - h.v * p.damping_ns_per_m) * (dt / p.virtual_mass_kg);
                 h.v = capped(h.v, p.max_speed_m_s);
                 h.w += (m - h.w * p.damping_nms_per_rad) * (dt / p.virtual_inertia_kgm2);
@@ -864,7 +895,7 @@ mod tests {
         for k in 0..1500 {
             let push = if k < 500 { 20.0 } else { 0.0 };
             let tau = tau_of(&a, &out.q, Vector6::new(0.0, push, 0.0, 0.0, 0.0, 0.0));
-            m.estimate(&a, &out.q, &tau);
+            m.estimate(&a, &out.q, &tau, true, DT);
             if let Err(e) = m.step(&a, DT, &mut out) {
                 panic!("cycle {k}: {e:?} at {:?}", out.q);
             }
@@ -877,7 +908,7 @@ mod tests {
         assert!(out.dq[..6].iter().all(|v| v.abs() < 1e-3), "{:?}", out.dq);
         // A push over the ceiling stops the arm.
         let tau = tau_of(&a, &out.q, Vector6::new(200.0, 0.0, 0.0, 0.0, 0.0, 0.0));
-        m.estimate(&a, &out.q, &tau);
+        m.estimate(&a, &out.q, &tau, true, DT);
         let e = m.step(&a, DT, &mut out).unwrap_err();
         assert!(
             e.is_stop() && matches!(e, ModeEnd::ForceLimit { .. }),
@@ -900,7 +931,7 @@ mod tests {
         // Pulled up and out, towards the fully stretched arm.
         for _ in 0..20_000 {
             let tau = tau_of(&a, &out.q, Vector6::new(30.0, 0.0, 30.0, 0.0, 0.0, 0.0));
-            m.estimate(&a, &out.q, &tau);
+            m.estimate(&a, &out.q, &tau, true, DT);
             let before = out.q;
             if let Err(e) = m.step(&a, DT, &mut out) {
                 end = Some(e);
@@ -951,7 +982,7 @@ mod tests {
                     Vector6::new(fv.x, fv.y, fv.z, 0.0, 0.0, 0.0)
                 },
             );
-            m.estimate(&a, &out.q, &tau);
+            m.estimate(&a, &out.q, &tau, true, DT);
             m.step(&a, DT, &mut out).unwrap();
         }
         trace
@@ -979,7 +1010,7 @@ mod tests {
         let tau = [0.0; MAX_JOINTS];
         let mut end = None;
         for _ in 0..5000 {
-            m.estimate(&a, &out.q, &tau);
+            m.estimate(&a, &out.q, &tau, true, DT);
             if let Err(e) = m.step(&a, DT, &mut out) {
                 end = Some(e);
                 break;
