@@ -25,11 +25,12 @@ pub const FILTER_S: f64 = 0.025;
 /// loaded (drive-sim's plant thread falls behind and its SYNC clock hunts):
 /// differentiated on the nominal cycle, that reads as an acceleration of
 /// every moving joint, an error of about 3.4 × |p| seen on joint 2 near full
-/// stretch at full speed (M·q̇ ≈ 3.7 N·m·s there). At rest it adds nothing; at
-/// 30 % speed about 3 N·m on the big joints.
-pub const MOMENTUM_MARGIN_PER_S: f64 = 2.0;
+/// stretch at full speed (M·q̇ ≈ 3.7 N·m·s there), at times nearly twice
+/// that (a trip at 22.3 N·m seen with an allowance of 2/s). At rest it adds
+/// nothing; at 30 % speed about 4 N·m on the big joints.
+pub const MOMENTUM_MARGIN_PER_S: f64 = 3.0;
 /// Updates in a row over the threshold that make a collision.
-pub const CONFIRM_UPDATES: u8 = 2;
+pub const CONFIRM_UPDATES: u8 = 3;
 /// Samples after a stall of every drive's feedback at once that only
 /// restart the observer (8 ms).
 const STALL_HOLD_UPDATES: u8 = 4;
@@ -520,10 +521,10 @@ impl CollisionDetector {
             self.residual[j] = k * (self.integral[j] - (p[j] - self.p0[j]));
             let before = self.tau_ext[j];
             self.tau_ext[j] = -self.residual[j];
-            // Over the threshold on two updates in a row, the same way round:
-            // a single sample's error (one feedback block off by a fraction
-            // of a cycle) is not taken for a collision; a push is, one cycle
-            // after it crossed.
+            // Over the threshold on three updates in a row, the same way
+            // round: a sample's error (a feedback block off by a fraction of
+            // a cycle, and the next that takes it back) is not taken for a
+            // collision; a push is, two cycles after it crossed.
             let over = self.tau_ext[j].abs() > self.threshold_at(j);
             let same_way = before * self.tau_ext[j] > 0.0;
             self.over[j] = if !over {
@@ -751,8 +752,9 @@ mod tests {
         // 30 N·m crosses 15 N·m after ln 2 time constants (about 17 ms,
         // 9 cycles), and the collision is the next update.
         // The threshold grows with the joint's momentum (MOMENTUM_MARGIN_PER_S):
-        // a few cycles more to cross it while the joint moves.
-        assert!((505..=518).contains(&k), "{k}");
+        // a few cycles more to cross it while the joint moves, and the third
+        // update over it stops.
+        assert!((505..=524).contains(&k), "{k}");
     }
 
     #[test]
@@ -898,7 +900,7 @@ mod tests {
         let (k, v) = hit.expect("detected");
         assert!(matches!(v, Verdict::Collision(c) if c.joint == 1), "{v:?}");
         assert!(d.restarts() >= 1);
-        assert!((505..=526).contains(&k), "{k}");
+        assert!((505..=532).contains(&k), "{k}");
     }
 
     #[test]
