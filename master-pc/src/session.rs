@@ -349,13 +349,6 @@ struct Ctx {
     conn: CancellationToken,
 }
 
-fn not_available(op: &str) -> ErrorBody {
-    ErrorBody::new(
-        ErrorCode::UnknownOp,
-        format!("operation {op} is not available in this build yet; use move_j, move_l, move_p, jog or the other listed operations"),
-    )
-}
-
 impl Ctx {
     async fn send(&self, r: &Response) {
         let _ = self
@@ -570,7 +563,10 @@ impl Ctx {
                 });
                 return None;
             }
-            Command::SetMode(_) => return Some(Err(not_available(&req.op))),
+            Command::SetMode(m) => match crate::force_mode::parse(&m) {
+                Ok(m) => ControlOp::SetMode(m),
+                Err(e) => return Some(Err(e)),
+            },
         };
         match control(&self.shared, op).await {
             Ok(Reply::Done(v)) => Some(Ok(v)),
