@@ -524,19 +524,17 @@ impl Controller {
         let p = ProgramRun::new(plan, run);
         let count = p.count();
         self.program = Some(p);
-        let _ = self.begin_program_motion();
+        let _ = self.begin_program_motion(Op::RunProgram);
         Ok(Reply::Done(
             json!({ "waypoints": count, "duration_s": duration }),
         ))
     }
 
     /// Starts the program's current segment and tells the supervisor the
-    /// arm moves; the duration of that segment, if one started.
-    fn begin_program_motion(&mut self) -> Option<f64> {
+    /// arm moves because of `op`; the duration of that segment, if one started.
+    fn begin_program_motion(&mut self, op: Op) -> Option<f64> {
         let d = self.program_go()?;
-        if let Some(seg) = self.program.as_ref().and_then(ProgramRun::current) {
-            self.supervisor.begin_motion(seg.op());
-        }
+        self.supervisor.begin_motion(op);
         Some(d)
     }
 
@@ -585,16 +583,16 @@ impl Controller {
         let now = match r.line {
             ResumeLine::Line(plan) => {
                 self.cartesian = Some(Cartesian::Line(LineMotion::new(plan)));
-                self.supervisor.begin_motion(Op::MoveL);
+                self.supervisor.begin_motion(Op::ResumeProgram);
                 plan.duration() / ov
             }
             ResumeLine::AtTarget => {
                 if let Some(p) = &mut self.program {
                     p.advance(Finish::Reached);
                 }
-                self.begin_program_motion().unwrap_or(0.0)
+                self.begin_program_motion(Op::ResumeProgram).unwrap_or(0.0)
             }
-            ResumeLine::Joint => self.begin_program_motion().unwrap_or(0.0),
+            ResumeLine::Joint => self.begin_program_motion(Op::ResumeProgram).unwrap_or(0.0),
         };
         Ok(Reply::Done(json!({
             "state": "running",

@@ -980,7 +980,7 @@ mod tests {
         assert_eq!(
             tr,
             vec![
-                (OperatorState::Moving, Cause::Command(Op::MoveJ)),
+                (OperatorState::Moving, Cause::Command(Op::RunProgram)),
                 (OperatorState::Enabled, Cause::MotionFinished)
             ]
         );

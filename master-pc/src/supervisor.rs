@@ -47,6 +47,10 @@ pub enum Op {
     Jog,
     /// `set_mode`.
     SetMode,
+    /// `run_program`.
+    RunProgram,
+    /// `resume_program`.
+    ResumeProgram,
 }
 
 impl Op {
@@ -65,6 +69,8 @@ impl Op {
             Op::MoveP => "move_p",
             Op::Jog => "jog",
             Op::SetMode => "set_mode",
+            Op::RunProgram => "run_program",
+            Op::ResumeProgram => "resume_program",
         }
     }
 }
@@ -562,9 +568,15 @@ impl Supervisor {
                 OperatorState::Disconnected => Err(unavailable()),
                 _ => Ok(true),
             },
-            Op::Stop | Op::Home | Op::MoveJ | Op::MoveL | Op::MoveP | Op::Jog | Op::SetMode => {
-                Ok(true)
-            }
+            Op::Stop
+            | Op::Home
+            | Op::MoveJ
+            | Op::MoveL
+            | Op::MoveP
+            | Op::Jog
+            | Op::SetMode
+            | Op::RunProgram
+            | Op::ResumeProgram => Ok(true),
         }
     }
 
