@@ -167,7 +167,7 @@ fn kinematics_rows(quick: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
     );
     for name in ["paper-6dof", "ref-7dof"] {
         let arm = Assembly::builtin(name)?;
-        let count = if quick { 200 } else { 5000 };
+        let count = if quick { 200 } else { 10_000 };
         let seed: Vec<f64> = arm
             .joints()
             .iter()
@@ -203,18 +203,21 @@ fn kinematics_rows(quick: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
                 }
             }
         }
+        let mean = times.iter().sum::<f64>() / count as f64;
         let t = sorted(times);
         row(
             rows,
             "kinematics",
-            format!("numerical IK {name}, {count} random reachable poses"),
             format!(
-                "success {:.2} %, median {:.1} µs, p99 {:.0} µs (wall)",
+                "numerical IK {name}, {count} random reachable poses from mid-range, at 1e-6 m / 1e-6 rad"
+            ),
+            format!(
+                "success {:.2} %, mean {mean:.1} µs, median {:.1} µs, p99 {:.0} µs (wall)",
                 100.0 * ok as f64 / count as f64,
                 pct(&t, 0.5),
                 pct(&t, 0.99)
             ),
-            "≥ 99.5 % (TRAC-IK), ≤ 0.3 ms",
+            "≥ 99.9 %, mean ≤ 50 µs (TRAC-IK 99.6–99.95 % at 0.26–0.43 ms)",
         );
     }
     Ok(())
