@@ -605,7 +605,7 @@ async fn system_rows(
         "move_j sent → first RPDO1 whose target moved a count, incl. the jerk-limited start",
         lat,
         reps,
-        "≤ 2 cycles + profile start",
+        "≤ 2 cycles (4 ms) p99 to the first RPDO carrying the motion",
     );
 
     // A request → the first RPDO1 that carries it, without a motion profile in
@@ -632,7 +632,7 @@ async fn system_rows(
         "enable sent → first RPDO1 with the new controlword",
         lat,
         reps,
-        "≤ 2 cycles (4 ms)",
+        "≤ 2 cycles (4 ms) p99",
     );
 
     // estop → every drive in quick stop active (statusword xxxx xxxx x00x 0111).
@@ -673,7 +673,7 @@ async fn system_rows(
         "estop sent → every drive reports quick stop active",
         lat,
         reps,
-        "≤ 3 cycles (6 ms)",
+        "≤ 2 cycles (4 ms) p99",
     );
     collision_rows(reps, &stack, &c, &seen, rows).await?;
     fan_out_rows(quick, &stack, &c, &seen, rows).await?;
