@@ -180,6 +180,11 @@ async fn metrics(State(state): State<HttpState>) -> impl IntoResponse {
         get(&c.modbus_connections),
     )
     .counter(
+        "modarm_motion_ctrl_modbus_busy_total",
+        "Modbus writes refused with exception 06: another connection holds the setpoint block.",
+        get(&c.modbus_busy),
+    )
+    .counter(
         "modarm_motion_ctrl_emcy_total",
         "EMCY messages received.",
         get(&c.emcy),

@@ -14,6 +14,7 @@
 
 pub mod boot;
 pub mod bus_load;
+pub mod command_block;
 pub mod cycle;
 pub mod http;
 pub mod identity;

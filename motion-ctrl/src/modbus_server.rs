@@ -11,6 +11,7 @@ use tokio_modbus::server::tcp::{accept_tcp_connection, Server};
 use tokio_modbus::{ExceptionCode, Request, Response};
 
 use crate::process_image::{lock, Counters, ProcessImage};
+use crate::register_map::RegisterMap;
 
 /// Most Modbus connections served at once; more are refused until one closes.
 pub const MAX_CONNECTIONS: usize = 16;
@@ -21,6 +22,8 @@ pub struct MapService {
     image: Arc<ProcessImage>,
     /// Who is connected, for logs.
     peer: SocketAddr,
+    /// This connection's id in the image's command block.
+    id: u64,
     /// Held while the connection lives, so the connection cap frees up on close.
     _permit: OwnedSemaphorePermit,
 }
@@ -46,9 +49,48 @@ fn writes_sequence(req: &Request<'_>) -> bool {
     }
 }
 
+impl Drop for MapService {
+    fn drop(&mut self) {
+        // The connection closed: a writer that leaves frees the block at once.
+        lock(&self.image.command_block).release(self.id);
+    }
+}
+
+/// What a write request would be refused for, checked before the writer's
+/// claim so that a bad request gets 02/03 whoever holds the block; `None` for reads.
+fn write_check(map: &RegisterMap, req: &Request<'_>) -> Option<Result<(), MapError>> {
+    match req {
+        Request::WriteSingleRegister(a, v) => Some(map.check_write_request(*a, &[*v])),
+        Request::WriteMultipleRegisters(a, vs) => Some(map.check_write_request(*a, vs)),
+        Request::ReadWriteMultipleRegisters(ra, rn, wa, vs) => {
+            Some(map.check_read_write_request(*ra, *rn, *wa, vs))
+        }
+        _ => None,
+    }
+}
+
 impl MapService {
     fn answer(&self, req: Request<'static>) -> Result<Response, ExceptionCode> {
         let mut map = lock(&self.image.registers);
+        let now = std::time::Instant::now();
+        lock(&self.image.command_block).seen(self.id, now);
+        if let Some(check) = write_check(&map, &req) {
+            if let Err(e) = check {
+                drop(map);
+                tracing::warn!(peer = %self.peer, request = ?req, "refused a modbus request: {e}");
+                return Err(exception(e));
+            }
+            if let Err(busy) = lock(&self.image.command_block).claim(self.id, now) {
+                drop(map);
+                Counters::bump(&self.image.counters.modbus_busy);
+                tracing::warn!(
+                    peer = %self.peer,
+                    holder = busy.holder,
+                    "refused a modbus write with exception 06 (server device busy): another connection holds the setpoint block; it frees when that client disconnects or sends nothing for 1 s"
+                );
+                return Err(ExceptionCode::ServerDeviceBusy);
+            }
+        }
         let r = match &req {
             Request::ReadHoldingRegisters(a, n) => {
                 map.read_holding(*a, *n).map(Response::ReadHoldingRegisters)
@@ -117,9 +159,13 @@ pub async fn run(
             };
             Counters::bump(&image.counters.modbus_connections);
             tracing::info!(%peer, "modbus client connected");
+            let id = image
+                .next_connection
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             Ok(Some(MapService {
                 image: image.clone(),
                 peer,
+                id,
                 _permit: permit,
             }))
         }

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use proto::canopen::{NmtState, Tpdo1, Tpdo2};
 use proto::modbus::{FaultCode, MAX_JOINTS};
 
+use crate::command_block::CommandBlock;
 use crate::cycle::{BootPhase, CycleInput};
 use crate::interpolator::SampleClock;
 use crate::register_map::RegisterMap;
@@ -97,6 +98,8 @@ pub struct Counters {
     pub modbus_exceptions: AtomicU64,
     /// Modbus connections accepted.
     pub modbus_connections: AtomicU64,
+    /// Writes refused with exception 06 because another connection holds the setpoint block.
+    pub modbus_busy: AtomicU64,
     /// EMCY messages received.
     pub emcy: AtomicU64,
     /// PDOs of the wrong length, dropped.
@@ -127,6 +130,10 @@ pub struct ProcessImage {
     pub origin: Instant,
     /// The Modbus register map.
     pub registers: Mutex<RegisterMap>,
+    /// Which Modbus connection may write the setpoints; taken after `registers`.
+    pub command_block: Mutex<CommandBlock>,
+    /// The id the next Modbus connection gets, for `command_block`.
+    pub next_connection: AtomicU64,
     /// When the master last wrote its sequence register, ns after `origin` plus
     /// one (0: never); stored while `registers` is held, so the pair is consistent.
     pub setpoints_at_ns: AtomicU64,
@@ -161,6 +168,8 @@ impl ProcessImage {
             dof,
             origin: Instant::now(),
             registers: Mutex::new(RegisterMap::new()),
+            command_block: Mutex::new(CommandBlock::default()),
+            next_connection: AtomicU64::new(1),
             setpoints_at_ns: AtomicU64::new(0),
             sample_clock: Mutex::new(SampleClock::default()),
             master_period_ns: 2_000_000,

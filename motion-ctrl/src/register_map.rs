@@ -66,10 +66,7 @@ impl RegisterMap {
 
     /// FC06 and FC16: writes holding registers of the setpoint block.
     pub fn write(&mut self, start: u16, values: &[u16]) -> Result<(), MapError> {
-        if values.is_empty() || values.len() > usize::from(MAX_WRITE) {
-            return Err(MapError::IllegalValue);
-        }
-        self.check_write(start, values)?;
+        self.check_write_request(start, values)?;
         self.apply_write(start, values);
         Ok(())
     }
@@ -82,13 +79,32 @@ impl RegisterMap {
         write_start: u16,
         values: &[u16],
     ) -> Result<Vec<u16>, MapError> {
+        self.check_read_write_request(read_start, read_count, write_start, values)?;
+        self.apply_write(write_start, values);
+        self.read_holding(read_start, read_count)
+    }
+
+    /// Checks an FC06/FC16 write without applying it: what [`RegisterMap::write`] would refuse.
+    pub fn check_write_request(&self, start: u16, values: &[u16]) -> Result<(), MapError> {
+        if values.is_empty() || values.len() > usize::from(MAX_WRITE) {
+            return Err(MapError::IllegalValue);
+        }
+        self.check_write(start, values)
+    }
+
+    /// Checks an FC23 without applying it: what [`RegisterMap::read_write`] would refuse.
+    pub fn check_read_write_request(
+        &self,
+        read_start: u16,
+        read_count: u16,
+        write_start: u16,
+        values: &[u16],
+    ) -> Result<(), MapError> {
         if values.len() > usize::from(MAX_READ_WRITE_WRITE) || values.is_empty() {
             return Err(MapError::IllegalValue);
         }
         Self::holding_range(read_start, read_count)?;
-        self.check_write(write_start, values)?;
-        self.apply_write(write_start, values);
-        self.read_holding(read_start, read_count)
+        self.check_write(write_start, values)
     }
 
     fn check_write(&self, start: u16, values: &[u16]) -> Result<(), MapError> {

@@ -132,6 +132,65 @@ async fn the_map_answers_fc23_and_refuses_bad_requests() {
             .contains("modarm_motion_ctrl_modbus_exceptions_total 5"),
         "{metrics}"
     );
+    // A second client reads freely, but its writes get exception 06 while
+    // the first holds the setpoint block; a bad request still gets its own 02/03.
+    let mut other = mc.modbus().await;
+    assert_eq!(
+        other.read_holding_registers(2, 1).await.unwrap().unwrap(),
+        vec![77]
+    );
+    assert_eq!(
+        other.write_single_register(2, 78).await.unwrap(),
+        Err(ExceptionCode::ServerDeviceBusy)
+    );
+    assert_eq!(
+        other
+            .read_write_multiple_registers(feedback::MIRROR_BASE, feedback::LEN, 0, &regs)
+            .await
+            .unwrap(),
+        Err(ExceptionCode::ServerDeviceBusy)
+    );
+    assert_eq!(
+        other.write_single_register(1, 2).await.unwrap(),
+        Err(ExceptionCode::IllegalDataValue)
+    );
+    assert_eq!(
+        ctx.read_holding_registers(2, 1).await.unwrap().unwrap(),
+        vec![77],
+        "the refused writes changed nothing"
+    );
+    // The holder disconnects: the block is free at once.
+    ctx.disconnect().await.unwrap();
+    drop(ctx);
+    // Closing is seen by the server a moment later; until then it answers 06.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    loop {
+        match other.write_single_register(2, 79).await.unwrap() {
+            Ok(()) => break,
+            Err(ExceptionCode::ServerDeviceBusy) => {
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "the holder's disconnect did not free the block within 5 s"
+                );
+                tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+            }
+            Err(e) => panic!("unexpected exception {e:?}"),
+        }
+    }
+    assert_eq!(
+        other.read_holding_registers(2, 1).await.unwrap().unwrap(),
+        vec![79]
+    );
+    let (_, metrics) = mc.get("/metrics").await;
+    let busy: f64 = metrics
+        .as_str()
+        .unwrap()
+        .lines()
+        .find_map(|l| l.strip_prefix("modarm_motion_ctrl_modbus_busy_total "))
+        .expect("the busy counter is exported")
+        .parse()
+        .unwrap();
+    assert!(busy >= 2.0, "{busy} writes refused as busy");
     mc.stop().await;
 }
 
