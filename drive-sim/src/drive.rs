@@ -688,7 +688,8 @@ impl Drive {
             (S::OperationEnabled, C::QuickStop) => S::QuickStopActive,
             // Transition 16 (quick stop → enabled) is not offered: after a
             // quick stop nothing resumes without a fresh enable sequence.
-            (S::QuickStopActive, C::DisableVoltage | C::Shutdown) => S::SwitchOnDisabled,
+            // Transition 12: only Disable voltage leaves quick stop active.
+            (S::QuickStopActive, C::DisableVoltage) => S::SwitchOnDisabled,
             (s, _) => s,
         };
         if next == self.state {
@@ -1353,34 +1354,221 @@ mod tests {
         assert!(!a.brake, "the brake opens in operation enabled");
     }
 
+    /// What is done to a drive in one row of the transition table.
+    #[derive(Debug, Clone, Copy)]
+    enum Stimulus {
+        /// Power on: the drive object is created and initialises.
+        PowerOn,
+        /// Initialisation completes: the boot.
+        Boot,
+        /// Controlwords, one per SYNC (RPDO1), the last one the row's command.
+        Controlwords(&'static [u16]),
+        /// A fault (overtemperature) appears.
+        Fault,
+        /// The fault reaction completes: the brake holds and a plant step runs.
+        ReactionDone,
+        /// Fault reset (0x80) in Fault, its bit 7 already high in the
+        /// controlword before the fault (enabled with 0x8F): no rising edge.
+        ResetHeldHigh,
+    }
+
+    /// A bench whose drive is in `state`, reached the way a master reaches it.
+    fn bench_in(state: Cia402State) -> Bench {
+        use Cia402State as S;
+        let mut b = Bench::new();
+        b.frame(NmtCommand::Start.frame(0));
+        let walk: &[u16] = match state {
+            S::SwitchOnDisabled => &[],
+            S::ReadyToSwitchOn => &[0x06],
+            S::SwitchedOn => &[0x06, 0x07],
+            S::OperationEnabled | S::FaultReactionActive | S::Fault => &[0x06, 0x07, 0x0F],
+            S::QuickStopActive => &[0x06, 0x07, 0x0F, 0x02],
+            S::NotReadyToSwitchOn => unreachable!("before the boot: see PowerOn"),
+        };
+        for cw in walk {
+            b.cycle(*cw, 1000);
+        }
+        if matches!(state, S::FaultReactionActive | S::Fault) {
+            b.sense.brake_engaged = false;
+            b.drive
+                .set_condition(Condition::Overtemperature, true, b.now, &mut Vec::new());
+            b.drive
+                .set_condition(Condition::Overtemperature, false, b.now, &mut Vec::new());
+        }
+        if state == S::Fault {
+            b.sense.brake_engaged = true;
+            b.advance(500);
+        }
+        assert_eq!(b.drive.state(), state, "bench_in({state:?})");
+        b
+    }
+
+    /// The statusword pattern of each state, as CiA 402 tabulates it: (mask, value) of bits 0–6.
+    fn statusword_pattern(state: Cia402State) -> (u16, u16) {
+        use Cia402State as S;
+        match state {
+            S::NotReadyToSwitchOn => (0x4F, 0x00),
+            S::SwitchOnDisabled => (0x4F, 0x40),
+            S::ReadyToSwitchOn => (0x6F, 0x21),
+            S::SwitchedOn => (0x6F, 0x23),
+            S::OperationEnabled => (0x6F, 0x27),
+            S::QuickStopActive => (0x6F, 0x07),
+            S::FaultReactionActive => (0x4F, 0x0F),
+            S::Fault => (0x4F, 0x08),
+        }
+    }
+
     #[test]
     fn transitions_follow_the_cia402_table() {
         use Cia402State as S;
-        // (commands to reach the state, command, expected state)
-        let table: &[(&[u16], u16, S)] = &[
-            (&[], 0x07, S::SwitchOnDisabled),
-            (&[], 0x0F, S::SwitchOnDisabled),
-            (&[0x06], 0x00, S::SwitchOnDisabled),
-            (&[0x06], 0x02, S::SwitchOnDisabled),
-            (&[0x06], 0x0F, S::ReadyToSwitchOn),
-            (&[0x06, 0x07], 0x06, S::ReadyToSwitchOn),
-            (&[0x06, 0x07], 0x00, S::SwitchOnDisabled),
-            (&[0x06, 0x07, 0x0F], 0x07, S::SwitchedOn),
-            (&[0x06, 0x07, 0x0F], 0x06, S::ReadyToSwitchOn),
-            (&[0x06, 0x07, 0x0F], 0x00, S::SwitchOnDisabled),
-            (&[0x06, 0x07, 0x0F], 0x02, S::QuickStopActive),
-            (&[0x06, 0x07, 0x0F, 0x02], 0x0F, S::QuickStopActive),
-            (&[0x06, 0x07, 0x0F, 0x02], 0x00, S::SwitchOnDisabled),
-            (&[0x06, 0x07, 0x0F, 0x02], 0x06, S::SwitchOnDisabled),
+        use Stimulus::*;
+        // CiA 402's power state machine, one row per transition (its number
+        // from the profile, None for a command that must change nothing),
+        // from state, stimulus, to state. Controlwords: 0x06 shutdown, 0x07
+        // switch on / disable operation, 0x0F enable operation, 0x00 disable
+        // voltage, 0x02 quick stop, 0x80 fault reset (rising edge of bit 7).
+        #[rustfmt::skip]
+        let table: &[(Option<u8>, S, Stimulus, S)] = &[
+            (Some(0),  S::NotReadyToSwitchOn,  PowerOn,                       S::NotReadyToSwitchOn),
+            (Some(1),  S::NotReadyToSwitchOn,  Boot,                          S::SwitchOnDisabled),
+            (Some(2),  S::SwitchOnDisabled,    Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (Some(3),  S::ReadyToSwitchOn,     Controlwords(&[0x07]),         S::SwitchedOn),
+            (Some(4),  S::SwitchedOn,          Controlwords(&[0x0F]),         S::OperationEnabled),
+            (Some(5),  S::OperationEnabled,    Controlwords(&[0x07]),         S::SwitchedOn),
+            (Some(6),  S::SwitchedOn,          Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (Some(7),  S::ReadyToSwitchOn,     Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            (Some(7),  S::ReadyToSwitchOn,     Controlwords(&[0x02]),         S::SwitchOnDisabled),
+            (Some(8),  S::OperationEnabled,    Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (Some(9),  S::OperationEnabled,    Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            (Some(10), S::SwitchedOn,          Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            (Some(10), S::SwitchedOn,          Controlwords(&[0x02]),         S::SwitchOnDisabled),
+            (Some(11), S::OperationEnabled,    Controlwords(&[0x02]),         S::QuickStopActive),
+            (Some(12), S::QuickStopActive,     Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            // With nothing to stop (power stage off) the reaction is over at
+            // once: 13 and 14 in one step.
+            (Some(13), S::SwitchOnDisabled,    Fault,                         S::Fault),
+            (Some(13), S::SwitchedOn,          Fault,                         S::Fault),
+            (Some(13), S::OperationEnabled,    Fault,                         S::FaultReactionActive),
+            (Some(13), S::QuickStopActive,     Fault,                         S::FaultReactionActive),
+            (Some(14), S::FaultReactionActive, ReactionDone,                  S::Fault),
+            (Some(15), S::Fault,               Controlwords(&[0x00, 0x80]),   S::SwitchOnDisabled),
+            (Some(15), S::Fault,               Controlwords(&[0x80]),         S::SwitchOnDisabled),
+            // Commands that do not apply in the state change nothing.
+            (None,     S::SwitchOnDisabled,    Controlwords(&[0x07]),         S::SwitchOnDisabled),
+            (None,     S::SwitchOnDisabled,    Controlwords(&[0x0F]),         S::SwitchOnDisabled),
+            (None,     S::SwitchOnDisabled,    Controlwords(&[0x02]),         S::SwitchOnDisabled),
+            (None,     S::ReadyToSwitchOn,     Controlwords(&[0x0F]),         S::ReadyToSwitchOn),
+            (None,     S::ReadyToSwitchOn,     Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (None,     S::SwitchedOn,          Controlwords(&[0x07]),         S::SwitchedOn),
+            (None,     S::OperationEnabled,    Controlwords(&[0x0F]),         S::OperationEnabled),
+            // 16 (quick stop active → operation enabled) is not offered: after a
+            // quick stop nothing resumes without the whole enable sequence.
+            (None,     S::QuickStopActive,     Controlwords(&[0x0F]),         S::QuickStopActive),
+            (None,     S::QuickStopActive,     Controlwords(&[0x06]),         S::QuickStopActive),
+            (None,     S::QuickStopActive,     Controlwords(&[0x07]),         S::QuickStopActive),
+            (None,     S::QuickStopActive,     Controlwords(&[0x02]),         S::QuickStopActive),
+            (None,     S::Fault,               Controlwords(&[0x06, 0x07, 0x0F, 0x00]), S::Fault),
+            // Fault reset acts on the rising edge only, and not while the cause lasts.
+            (None,     S::Fault,               ResetHeldHigh,                 S::Fault),
+            (None,     S::FaultReactionActive, Controlwords(&[0x80]),         S::FaultReactionActive),
         ];
-        for (path, cw, expected) in table {
-            let mut b = Bench::new();
-            b.frame(NmtCommand::Start.frame(0));
-            for c in path.iter() {
-                b.cycle(*c, 1000);
+        for &(number, from, stimulus, to) in table {
+            let what = format!("transition {number:?}: {from:?} + {stimulus:?}");
+            let (drive, frames) = match stimulus {
+                PowerOn => {
+                    let d = Drive::new(spec());
+                    assert!(!d.booted(), "{what}: no boot-up before initialisation");
+                    (d, Vec::new())
+                }
+                Boot => {
+                    let mut d = Drive::new(spec());
+                    let mut out = Vec::new();
+                    d.boot(0, &mut out);
+                    assert_eq!(out[0].payload(), &[0x00], "{what}: boot-up message");
+                    (d, out)
+                }
+                Controlwords(words) => {
+                    let mut b = bench_in(from);
+                    let mut frames = Vec::new();
+                    for w in words {
+                        frames = b.cycle(*w, 1000);
+                    }
+                    // The TPDO1 of the SYNC that applied the command carries the new state.
+                    let tpdo = frames
+                        .iter()
+                        .find(|f| f.can_id == 0x182)
+                        .unwrap_or_else(|| panic!("{what}: a TPDO1 at the SYNC"));
+                    let sw = Tpdo1::decode(tpdo).unwrap().statusword;
+                    assert_eq!(sw, b.drive.statusword().0, "{what}: TPDO1 statusword");
+                    (b.drive, frames)
+                }
+                Fault => {
+                    let mut b = bench_in(from);
+                    b.sense.brake_engaged =
+                        from != S::OperationEnabled && from != S::QuickStopActive;
+                    let mut out = Vec::new();
+                    b.drive
+                        .set_condition(Condition::Overtemperature, true, b.now, &mut out);
+                    assert_eq!(
+                        emcy_codes(&out),
+                        vec![emcy_code::OVERTEMPERATURE],
+                        "{what}: EMCY with the fault's code"
+                    );
+                    (b.drive, out)
+                }
+                ReactionDone => {
+                    let mut b = bench_in(from);
+                    b.sense.brake_engaged = true;
+                    let out = b.advance(500);
+                    (b.drive, out)
+                }
+                ResetHeldHigh => {
+                    let mut b = Bench::new();
+                    b.frame(NmtCommand::Start.frame(0));
+                    for cw in [0x06, 0x07, 0x8F] {
+                        b.cycle(cw, 1000);
+                    }
+                    assert_eq!(b.drive.state(), S::OperationEnabled, "{what}: 0x8F enables");
+                    b.drive
+                        .set_condition(Condition::Overtemperature, true, b.now, &mut Vec::new());
+                    b.drive.set_condition(
+                        Condition::Overtemperature,
+                        false,
+                        b.now,
+                        &mut Vec::new(),
+                    );
+                    b.advance(500);
+                    assert_eq!(b.drive.state(), from, "{what}");
+                    let out = b.cycle(0x80, 1000);
+                    (b.drive, out)
+                }
+            };
+            assert_eq!(drive.state(), to, "{what}");
+            let sw = drive.statusword().0;
+            let (mask, value) = statusword_pattern(to);
+            assert_eq!(sw & mask, value, "{what}: statusword {sw:#06x}");
+            assert_ne!(sw & Statusword::REMOTE, 0, "{what}: remote (bit 9)");
+            let voltage = matches!(
+                to,
+                S::ReadyToSwitchOn
+                    | S::SwitchedOn
+                    | S::OperationEnabled
+                    | S::QuickStopActive
+                    | S::FaultReactionActive
+            );
+            assert_eq!(
+                sw & Statusword::VOLTAGE_ENABLED != 0,
+                voltage,
+                "{what}: voltage enabled (bit 4) in {sw:#06x}"
+            );
+            if to == S::SwitchOnDisabled && from == S::Fault {
+                assert_eq!(
+                    emcy_codes(&frames),
+                    vec![emcy_code::NO_ERROR],
+                    "{what}: the reset clears the error with an EMCY 0000"
+                );
+                assert_eq!(drive.error_code(), 0, "{what}: 0x603F cleared");
             }
-            b.cycle(*cw, 1000);
-            assert_eq!(b.drive.state(), *expected, "{path:x?} then {cw:#x}");
         }
     }
 
