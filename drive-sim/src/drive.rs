@@ -22,8 +22,9 @@ pub const MASTER_NODE: u8 = 127;
 pub const DEVICE_TYPE: u32 = 0x0002_0192;
 /// Vendor id in 0x1018 sub 1 ("MAR").
 pub const VENDOR_ID: u32 = 0x004D_4152;
-/// TPDO2 goes out on every this many SYNCs.
-pub const TPDO2_EVERY: u32 = 10;
+/// TPDO2 goes out on every this many SYNCs until a master writes its
+/// transmission type (0x1801 sub 2); motion-ctrl makes it 100 ms.
+pub const TPDO2_EVERY: u8 = 10;
 /// Plant steps the torque filter can average over.
 const TORQUE_RING: usize = 16;
 /// Without a SYNC for this long, µs, the torque filter's output follows every step.
@@ -277,6 +278,8 @@ pub struct Drive {
     enabled_at: Micros,
     /// SYNCs counted in Operational, to send TPDO2 every Nth.
     syncs: u32,
+    /// TPDO2's transmission type (0x1801 sub 2): every this many SYNCs, 1–240.
+    tpdo2_every: u8,
     /// Heartbeat producer time (0x1017), ms; 0 disables it.
     heartbeat_ms: u16,
     /// When the last heartbeat was sent.
@@ -354,6 +357,7 @@ impl Drive {
             heartbeat_ms: DEFAULT_HEARTBEAT_MS,
             last_heartbeat: 0,
             consumer: DEFAULT_CONSUMER,
+            tpdo2_every: TPDO2_EVERY,
             mode: MODE_CSP,
             following_window: DEFAULT_FOLLOWING_WINDOW,
             limits,
@@ -605,7 +609,11 @@ impl Drive {
             .frame(node),
         );
         self.syncs = self.syncs.wrapping_add(1);
-        if self.syncs.is_multiple_of(TPDO2_EVERY) {
+        // Every Nth SYNC, in the phase of the node id: drives started by one
+        // NMT command then send their TPDO2s in different cycles, not all in
+        // one (what CiA 301's SYNC start value does with a SYNC counter,
+        // which this bus's SYNC does not carry).
+        if (self.syncs + u32::from(node)).is_multiple_of(u32::from(self.tpdo2_every)) {
             out.push(
                 Tpdo2 {
                     velocity_actual: self.velocity_counts(),
@@ -1030,6 +1038,12 @@ impl ObjectDictionary for Dictionary<'_> {
             (od::TPDO1_MAPPING, 1) => u32v(0x6041_0010),
             (od::TPDO1_MAPPING, 2) => u32v(0x6064_0020),
             (od::TPDO1_MAPPING, 3) => u32v(0x6077_0010),
+            (TPDO1_COMMUNICATION, 0) => u8v(2),
+            (TPDO1_COMMUNICATION, 1) => u32v(u32::from(proto::canopen::cob::tpdo1(s.node))),
+            (TPDO1_COMMUNICATION, 2) => u8v(1),
+            (TPDO2_COMMUNICATION, 0) => u8v(2),
+            (TPDO2_COMMUNICATION, 1) => u32v(u32::from(proto::canopen::cob::tpdo2(s.node))),
+            (TPDO2_COMMUNICATION, 2) => u8v(d.tpdo2_every),
             (TPDO2_MAPPING, 0) => u8v(2),
             (TPDO2_MAPPING, 1) => u32v(0x606C_0020),
             (TPDO2_MAPPING, 2) => u32v(0x603F_0010),
@@ -1076,6 +1090,7 @@ impl ObjectDictionary for Dictionary<'_> {
                 | (od::TARGET_POSITION, 0)
                 | (od::SOFTWARE_POSITION_LIMIT, 1)
                 | (od::SOFTWARE_POSITION_LIMIT, 2)
+                | (TPDO2_COMMUNICATION, 2)
         );
         if !writable {
             return Err(sdo_abort::READ_ONLY);
@@ -1090,6 +1105,13 @@ impl ObjectDictionary for Dictionary<'_> {
         match (index, sub) {
             (od::CONSUMER_HEARTBEAT, 1) => d.consumer = u32v(),
             (od::PRODUCER_HEARTBEAT, 0) => d.heartbeat_ms = u16v(),
+            (TPDO2_COMMUNICATION, 2) => {
+                // Synchronous every Nth SYNC (CiA 301 types 1–240) only.
+                if !(1..=240).contains(&data[0]) {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                d.tpdo2_every = data[0];
+            }
             (od::CONTROLWORD, 0) => {
                 let now = self.now;
                 d.apply_controlword(u16v(), now, &mut self.out);
@@ -1137,6 +1159,10 @@ impl ObjectDictionary for Dictionary<'_> {
 
 /// TPDO2 mapping record (0x1A01).
 const TPDO2_MAPPING: u16 = 0x1A01;
+/// TPDO1 communication parameters (0x1800): COB-ID and transmission type (1, every SYNC).
+const TPDO1_COMMUNICATION: u16 = 0x1800;
+/// TPDO2 communication parameters (0x1801): COB-ID and transmission type (writable).
+const TPDO2_COMMUNICATION: u16 = 0x1801;
 
 /// Every object index the dictionary holds, to tell "no sub-index" from "no object".
 const OBJECTS: &[u16] = &[
@@ -1149,6 +1175,8 @@ const OBJECTS: &[u16] = &[
     od::RPDO1_MAPPING,
     od::TPDO1_MAPPING,
     TPDO2_MAPPING,
+    TPDO1_COMMUNICATION,
+    TPDO2_COMMUNICATION,
     od::MODULE,
     od::ERROR_CODE,
     od::CONTROLWORD,
@@ -1801,20 +1829,66 @@ mod tests {
     }
 
     #[test]
-    fn tpdo2_goes_out_on_every_tenth_sync() {
+    fn tpdo2_goes_out_on_every_nth_sync_in_the_phase_of_the_node() {
         let mut b = Bench::new();
         b.frame(NmtCommand::Start.frame(0));
-        let mut tpdo2 = 0;
-        for _ in 0..30 {
-            let out = b.frame(proto::canopen::sync_frame());
-            for f in &out {
-                if let Cob::Tpdo2(2) = Cob::of(f) {
-                    tpdo2 += 1;
-                    assert_eq!(Tpdo2::decode(f).unwrap().error_code, 0);
+        let tpdo2_syncs = |b: &mut Bench, n: u32| -> Vec<u32> {
+            let mut at = Vec::new();
+            for k in 1..=n {
+                let out = b.frame(proto::canopen::sync_frame());
+                for f in &out {
+                    if let Cob::Tpdo2(2) = Cob::of(f) {
+                        at.push(k);
+                        assert_eq!(Tpdo2::decode(f).unwrap().error_code, 0);
+                    }
                 }
             }
+            at
+        };
+        // Node 2, every 10th: SYNCs 8, 18, 28 (count + node id a multiple of 10).
+        assert_eq!(tpdo2_syncs(&mut b, 30), vec![8, 18, 28]);
+        // The master sets every 50th (0x1801 sub 2).
+        let r = b.sdo(SdoRequest::Download {
+            index: 0x1801,
+            sub: 2,
+            data: vec![50],
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Download {
+                index: 0x1801,
+                sub: 2
+            }
+        );
+        assert_eq!(tpdo2_syncs(&mut b, 100), vec![18, 68]);
+        for bad in [0u8, 241, 255] {
+            let r = b.sdo(SdoRequest::Download {
+                index: 0x1801,
+                sub: 2,
+                data: vec![bad],
+            });
+            assert_eq!(
+                r,
+                SdoResponse::Abort {
+                    index: 0x1801,
+                    sub: 2,
+                    code: sdo_abort::VALUE_RANGE
+                },
+                "transmission type {bad}"
+            );
         }
-        assert_eq!(tpdo2, 3);
+        let r = b.sdo(SdoRequest::Upload {
+            index: 0x1801,
+            sub: 1,
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                index: 0x1801,
+                sub: 1,
+                data: 0x282u32.to_le_bytes().to_vec()
+            }
+        );
     }
 
     #[test]

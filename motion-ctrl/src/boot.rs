@@ -51,7 +51,12 @@ pub struct NetworkBoot {
     pub boot_ups: mpsc::Receiver<u8>,
     /// How long to wait for every boot-up before resetting again.
     pub boot_timeout: Duration,
+    /// TPDO2's transmission type written to each drive (every Nth SYNC).
+    pub tpdo2_every: u8,
 }
+
+/// TPDO2's communication parameter record (CiA 301); sub 2 is its transmission type.
+pub const TPDO2_COMMUNICATION: u16 = 0x1801;
 
 impl NetworkBoot {
     fn dof(&self) -> usize {
@@ -275,6 +280,9 @@ impl NetworkBoot {
             .await?;
         self.sdo
             .download(node, od::MODES_OF_OPERATION, 0, &MODE_CSP.to_le_bytes())
+            .await?;
+        self.sdo
+            .download(node, TPDO2_COMMUNICATION, 2, &[self.tpdo2_every])
             .await?;
         Ok(id)
     }

@@ -27,8 +27,6 @@ use crate::interpolator::{Interpolator, JointLimits};
 pub const SILENT_CYCLES: u32 = 25;
 /// Heartbeat age after which a drive counts as lost, ms.
 pub const HEARTBEAT_TIMEOUT_MS: u32 = 300;
-/// A TPDO2 older than this many cycles is not used for velocity; positions are differenced instead.
-pub const TPDO2_STALE_CYCLES: u32 = 20;
 
 /// Where the boot of the bus stands, as the cycle sees it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -95,7 +93,7 @@ pub struct CycleOutput {
 }
 
 /// The cycle's memory of one drive.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 struct NodeState {
     /// Last TPDO1 received; `None` until the first one after a (re)start.
     tpdo1: Option<Tpdo1>,
@@ -103,11 +101,9 @@ struct NodeState {
     prev_state: Option<Cia402State>,
     /// Cycles since the last TPDO1, for the lost-drive check.
     silent: u32,
-    /// Last velocity from TPDO2, counts/s.
-    tpdo2_velocity: i32,
-    /// Cycles since the last TPDO2.
-    tpdo2_age: u32,
-    /// Position of the previous cycle, to difference a velocity when TPDO2 is stale.
+    /// Position of the previous cycle, to difference the velocity: the
+    /// drives sample at SYNC instants one period apart, and TPDO2 (which
+    /// carries the drive's own velocity) comes only every 100 ms.
     prev_position: Option<i32>,
     /// Last EMCY code (0 none), shown in the joint's drive error register.
     error_code: u16,
@@ -121,26 +117,6 @@ struct NodeState {
     reset_pulse: bool,
     /// The drive is in Operation enabled and `hold_target` was latched on entering it.
     following: bool,
-}
-
-impl Default for NodeState {
-    fn default() -> Self {
-        Self {
-            tpdo1: None,
-            prev_state: None,
-            silent: 0,
-            tpdo2_velocity: 0,
-            // No TPDO2 yet: velocities are differenced until one arrives.
-            tpdo2_age: u32::MAX,
-            prev_position: None,
-            error_code: 0,
-            hold_target: 0,
-            boot_count: 0,
-            lost: false,
-            reset_pulse: false,
-            following: false,
-        }
-    }
 }
 
 /// The update step of the bus cycle and its supervision state.
@@ -386,15 +362,12 @@ impl Cycle {
                 }
                 None => n.silent = n.silent.saturating_add(1),
             }
-            match inp.tpdo2 {
-                Some(t) => {
-                    n.tpdo2_velocity = t.velocity_actual;
-                    n.tpdo2_age = 0;
-                    if t.error_code != 0 {
-                        n.error_code = t.error_code;
-                    }
+            // TPDO2 is the drives' diagnostic channel: its error code
+            // (0x603F) repeats a fault's code should its EMCY have been lost.
+            if let Some(t) = inp.tpdo2 {
+                if t.error_code != 0 {
+                    n.error_code = t.error_code;
                 }
-                None => n.tpdo2_age = n.tpdo2_age.saturating_add(1),
             }
             if let Some(code) = inp.emcy {
                 n.error_code = code;
@@ -541,13 +514,9 @@ impl Cycle {
             any_enabled |= state == Cia402State::OperationEnabled;
             any_quick_stop |= state == Cia402State::QuickStopActive;
             all_reached &= t.statusword & Statusword::TARGET_REACHED != 0;
-            let velocity_counts = if n.tpdo2_age <= TPDO2_STALE_CYCLES {
-                f64::from(n.tpdo2_velocity)
-            } else {
-                n.prev_position.map_or(0.0, |p| {
-                    f64::from(t.position_actual.wrapping_sub(p)) / period_s
-                })
-            };
+            let velocity_counts = n.prev_position.map_or(0.0, |p| {
+                f64::from(t.position_actual.wrapping_sub(p)) / period_s
+            });
             n.prev_position = Some(t.position_actual);
             let torque =
                 i64::from(t.torque_actual) * i64::from(input.nodes[j].rated_torque_mnm) / 1000;
@@ -1007,21 +976,22 @@ mod tests {
     }
 
     #[test]
-    fn velocity_comes_from_tpdo2_or_is_differenced() {
+    fn velocity_is_differenced_and_tpdo2_repeats_the_error_code() {
         let mut r = Rig::new(1);
         r.step();
         r.drives[0].position += 100;
         r.step();
         let expected = to_micro(counts_to_rad(100) / 0.002);
         assert!((r.out.feedback.joints[0].velocity - expected).abs() <= 1);
+        // A TPDO2's velocity does not replace the SYNC samples' difference;
+        // its error code shows when the EMCY was missed.
+        r.drives[0].position += 100;
         r.input.nodes[0].tpdo2 = Some(Tpdo2 {
             velocity_actual: proto::canopen::COUNTS_PER_REV as i32,
-            error_code: 0,
+            error_code: 0x4210,
         });
         r.step();
-        assert_eq!(
-            r.out.feedback.joints[0].velocity,
-            to_micro(std::f64::consts::TAU)
-        );
+        assert!((r.out.feedback.joints[0].velocity - expected).abs() <= 1);
+        assert_eq!(r.out.feedback.joints[0].drive_error, 0x4210);
     }
 }

@@ -218,19 +218,6 @@ pub enum Error {
     },
 }
 
-/// Bits one cycle puts on the bus with `dof` drives: SYNC, RPDO1 and TPDO1 per
-/// drive, a tenth of a TPDO2 per drive, and the heartbeats, with all-zero data.
-pub fn cycle_bits(dof: usize, cycle_us: u32) -> f64 {
-    use proto::canopen::{sync_frame, NmtState, Rpdo1, Tpdo1, Tpdo2};
-    let per_drive = Rpdo1::default().frame(1).wire_bits() + Tpdo1::default().frame(1).wire_bits();
-    let tpdo2 = f64::from(Tpdo2::default().frame(1).wire_bits()) / 10.0;
-    let heartbeats = f64::from(NmtState::Operational.heartbeat(1).wire_bits())
-        * (dof as f64 + 1.0)
-        * f64::from(cycle_us)
-        / 100_000.0;
-    f64::from(sync_frame().wire_bits()) + dof as f64 * (f64::from(per_drive) + tpdo2) + heartbeats
-}
-
 /// motion-ctrl with its sockets bound, ready to serve.
 pub struct MotionCtrl {
     /// The configuration it was bound with.
@@ -289,21 +276,33 @@ impl MotionCtrl {
                 ),
             });
         }
-        let load = cycle_bits(assembly.dof(), config.cycle_us) / f64::from(config.cycle_us);
+        let budget = bus_load::CycleBudget::new(assembly.dof(), config.cycle_us);
+        let load = budget.load();
         if load > 1.0 {
             return Err(Error::Cycle {
                 cycle_us: config.cycle_us,
                 why: format!(
-                    "needs {:.0} % of the 1 Mbit/s bus for {} drives",
+                    "needs {:.1} % of the 1 Mbit/s bus for {} drives ({} bits of SYNC, RPDO1 and TPDO1 every cycle, {:.0} on average with TPDO2 and heartbeats, in {} µs)",
                     load * 100.0,
-                    assembly.dof()
+                    assembly.dof(),
+                    budget.cyclic_bits(),
+                    budget.mean_bits(),
+                    config.cycle_us
                 ),
             });
         }
         if load > 0.7 {
             tracing::warn!(
-                load_percent = format_args!("{:.0}", load * 100.0),
-                "the bus cycle leaves little room on the bus; consider a longer --cycle-us"
+                load_percent = format_args!("{:.1}", load * 100.0),
+                worst_cycle_percent = format_args!("{:.1}", budget.worst_load() * 100.0),
+                "the bus cycle leaves little room on the bus (over 70 %); consider a longer --cycle-us"
+            );
+        } else {
+            tracing::info!(
+                load_percent = format_args!("{:.1}", load * 100.0),
+                worst_cycle_percent = format_args!("{:.1}", budget.worst_load() * 100.0),
+                tpdo2_every = budget.tpdo2_every,
+                "bus budget"
             );
         }
         let modbus = TcpListener::bind(config.modbus)
@@ -417,6 +416,7 @@ impl MotionCtrl {
             sdo: sdo_client::SdoClient::new(bus.clone(), sdo_rx),
             boot_ups: boot_rx,
             boot_timeout: Duration::from_millis(config.boot_timeout_ms.max(10)),
+            tpdo2_every: bus_load::tpdo2_every(config.cycle_us),
         };
         tasks.spawn(boot.run(stop_tx.subscribe()));
 
@@ -503,9 +503,18 @@ mod tests {
 
     #[test]
     fn the_default_cycle_fits_on_the_bus_and_a_short_one_does_not() {
-        let load = cycle_bits(6, 2000) / 2000.0;
+        let load = bus_load::CycleBudget::new(6, 2000).load();
         assert!(load > 0.5 && load < 0.8, "{load}");
-        assert!(cycle_bits(8, 500) / 500.0 > 1.0);
+        assert!(bus_load::CycleBudget::new(8, 500).load() > 1.0);
+    }
+
+    #[tokio::test]
+    async fn a_one_millisecond_cycle_for_six_drives_is_refused_with_its_load() {
+        let mut c = Config::for_test("udp://239.255.74.38:47138", "paper-6dof");
+        c.cycle_us = 1000;
+        let e = MotionCtrl::bind(c).await.err().unwrap().to_string();
+        assert!(e.contains("156.6 %"), "{e}");
+        assert!(e.contains("--cycle-us"), "{e}");
     }
 
     #[tokio::test]

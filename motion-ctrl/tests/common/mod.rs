@@ -159,6 +159,10 @@ impl Node {
                 (od::PRODUCER_HEARTBEAT, 0) | (od::CONSUMER_HEARTBEAT, 1) => {
                     SdoResponse::Download { index, sub }
                 }
+                // TPDO2's transmission type.
+                (0x1801, 2) if data.len() == 1 && (1..=240).contains(&data[0]) => {
+                    SdoResponse::Download { index, sub }
+                }
                 (od::MODES_OF_OPERATION, 0) if data == [8] => SdoResponse::Download { index, sub },
                 (od::MODES_OF_OPERATION, 0) => SdoResponse::Abort {
                     index,
