@@ -34,7 +34,7 @@ TOKEN = "measure-token-5c1d"
 
 
 class Bus(threading.Thread):
-    """Every frame on the bus with its arrival time (monotonic)."""
+    """Every frame on the bus with the kernel's arrival time (time.time())."""
 
     def __init__(self, spec):
         super().__init__(daemon=True)
@@ -48,7 +48,7 @@ class Bus(threading.Thread):
             m = self.bus.recv(0.1)
             if m is not None:
                 with self.lock:
-                    self.frames.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+                    self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data)))
 
     def since(self, t):
         with self.lock:
@@ -123,7 +123,7 @@ class Plant:
         while time.monotonic() < deadline:
             b = self.brakes()
             if all(x == engaged for x in b):
-                return time.monotonic()
+                return time.time()
         raise RuntimeError(f"brakes not all {engaged} within {timeout} s")
 
 
@@ -193,10 +193,15 @@ def main():
         plant = Plant(ready["drive_sim"])
         lost_emcy, lost_brake, lost_emcy_all = [], [], []
         freeze_rpdo, freeze_qsa, freeze_brake = [], [], []
+        skipped = 0
         for rep in range(a.reps):
             # 1. The drives lose SYNC, RPDO1 and the master's heartbeat.
             enable(master, plant)
-            t0 = time.monotonic()
+            if any(plant.brakes()):
+                print(f"rep {rep}: the arm stopped by itself before the freeze; left out")
+                skipped += 1
+                continue
+            t0 = time.time()
             os.kill(pids["motion-ctrl"], signal.SIGSTOP)
             try:
                 t_brake = plant.wait_brakes(True)
@@ -219,7 +224,11 @@ def main():
             time.sleep(1.0)
             # 2. The master's sequence freezes.
             enable(master, plant)
-            t0 = time.monotonic()
+            if any(plant.brakes()):
+                print(f"rep {rep}: the arm stopped by itself before the freeze; left out")
+                skipped += 1
+                continue
+            t0 = time.time()
             os.kill(pids["master-pc"], signal.SIGSTOP)
             try:
                 t_brake = plant.wait_brakes(True)
@@ -243,6 +252,7 @@ def main():
             )
             bus.clear()
             time.sleep(1.0)
+        print(f"repetitions left out (the arm had stopped by itself before the freeze): {skipped}")
         print(summary("SYNC lost → EMCY 0x8250 (each drive)", lost_emcy))
         print(summary("SYNC lost → EMCY 0x8250 (last of 6)", lost_emcy_all))
         print(summary("SYNC lost → every brake engaged (plant)", lost_brake))

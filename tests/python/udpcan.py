@@ -25,6 +25,7 @@ RTR_FLAG = 0x4000_0000
 ERR_FLAG = 0x2000_0000
 EFF_MASK = 0x1FFF_FFFF
 SFF_MASK = 0x7FF
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 def encode(msg):
@@ -80,6 +81,9 @@ class UdpCanBus(can.BusABC):
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         # The cycle puts about 7000 frames a second on the bus; room for a stall of this process.
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        # Each message's timestamp is the kernel's arrival time (CLOCK_REALTIME,
+        # as time.time()), not when this process got round to reading it.
+        s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         s.bind(self._dest)
         lo = socket.inet_aton("127.0.0.1")
         s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + lo)
@@ -107,11 +111,16 @@ class UdpCanBus(can.BusABC):
             ready, _, _ = select.select([self._sock], [], [], left)
             if not ready:
                 return None, False
-            datagram = self._sock.recv(64)
+            datagram, ancillary, _, _ = self._sock.recvmsg(64, socket.CMSG_SPACE(16))
             if datagram in self._sent:
                 self._sent.remove(datagram)
                 continue
-            msg = decode(datagram, time.time())
+            stamp = time.time()
+            for level, kind, data in ancillary:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= 16:
+                    sec, nsec = struct.unpack("qq", data[:16])
+                    stamp = sec + nsec * 1e-9
+            msg = decode(datagram, stamp)
             if msg is None:
                 self.malformed += 1
                 continue
