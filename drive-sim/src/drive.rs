@@ -8,7 +8,7 @@
 use proto::canopen::{
     counts_to_rad, emcy_code, od, rad_to_counts, sdo_abort, CanFrame, Cia402State, Cob,
     Controlword, DeviceCommand, Emcy, NmtCommand, NmtState, Rpdo1, Statusword, Tpdo1, Tpdo2,
-    COUNTS_PER_REV, MODE_CSP,
+    COUNTS_PER_REV, MODE_CSP, MODE_CST,
 };
 
 use crate::sdo::{ObjectDictionary, SdoServer};
@@ -183,6 +183,8 @@ pub enum Trip {
     HeartbeatLost,
     /// The position lagged the demand by more than 0x6065.
     FollowingError,
+    /// In cyclic synchronous torque the joint left its software position limits (0x607D).
+    PositionLimit,
 }
 
 impl Trip {
@@ -193,6 +195,7 @@ impl Trip {
             Trip::RpdoTimeout => emcy_code::RPDO_TIMEOUT,
             Trip::HeartbeatLost => emcy_code::HEARTBEAT,
             Trip::FollowingError => emcy_code::FOLLOWING_ERROR,
+            Trip::PositionLimit => emcy_code::POSITION_LIMIT,
         }
     }
 
@@ -206,6 +209,7 @@ impl Trip {
             Trip::RpdoTimeout => "rpdo_timeout",
             Trip::HeartbeatLost => "heartbeat_lost",
             Trip::FollowingError => "following_error",
+            Trip::PositionLimit => "position_limit",
         }
     }
 }
@@ -286,8 +290,12 @@ pub struct Drive {
     last_heartbeat: Micros,
     /// Heartbeat consumer entry (0x1016 sub 1): node << 16 | time ms.
     consumer: u32,
-    /// Modes of operation (0x6060); only CSP is supported.
+    /// Modes of operation (0x6060): cyclic synchronous position (8) or torque (10).
     mode: i8,
+    /// Target torque (0x6071), ‰ of rated, as written; taken at the next SYNC.
+    torque_written: i16,
+    /// Target torque in force (CST), ‰ of rated: the value written, from the SYNC after it.
+    target_torque: i16,
     /// Following error window (0x6065), counts.
     following_window: u32,
     /// Software position limits (0x607D), counts.
@@ -359,6 +367,8 @@ impl Drive {
             consumer: DEFAULT_CONSUMER,
             tpdo2_every: TPDO2_EVERY,
             mode: MODE_CSP,
+            torque_written: 0,
+            target_torque: 0,
             following_window: DEFAULT_FOLLOWING_WINDOW,
             limits,
             error_code: 0,
@@ -593,6 +603,8 @@ impl Drive {
             }
         }
         self.last_sync = Some(now);
+        // CST: a target torque takes effect at the SYNC, as an RPDO's would.
+        self.target_torque = self.torque_written;
         if let Some(r) = self.pending.take() {
             self.apply_controlword(r.controlword, now, out);
             if self.state == Cia402State::OperationEnabled && self.enabled_at != now {
@@ -687,7 +699,9 @@ impl Drive {
             (S::SwitchOnDisabled, C::Shutdown) if powered => S::ReadyToSwitchOn,
             (S::ReadyToSwitchOn, C::SwitchOn) if powered => S::SwitchedOn,
             (S::ReadyToSwitchOn, C::DisableVoltage | C::QuickStop) => S::SwitchOnDisabled,
-            (S::SwitchedOn, C::EnableOperation) if self.mode == MODE_CSP => S::OperationEnabled,
+            (S::SwitchedOn, C::EnableOperation) if matches!(self.mode, MODE_CSP | MODE_CST) => {
+                S::OperationEnabled
+            }
             (S::SwitchedOn, C::Shutdown) => S::ReadyToSwitchOn,
             (S::SwitchedOn, C::DisableVoltage | C::QuickStop) => S::SwitchOnDisabled,
             (S::OperationEnabled, C::SwitchOn) => S::SwitchedOn,
@@ -722,7 +736,16 @@ impl Drive {
         if self.state == S::QuickStopActive && next == S::SwitchOnDisabled && self.trip.is_some() {
             self.clear_error(out);
         }
+        if self.state == S::OperationEnabled {
+            // A torque target never outlives the enable it was meant for.
+            self.forget_torque();
+        }
         self.state = next;
+    }
+
+    fn forget_torque(&mut self) {
+        self.torque_written = 0;
+        self.target_torque = 0;
     }
 
     fn clear_error(&mut self, out: &mut Vec<CanFrame>) {
@@ -747,7 +770,7 @@ impl Drive {
         let bits = match trip {
             Trip::Condition(c) => c.error_register(),
             Trip::RpdoTimeout | Trip::HeartbeatLost => 0x10,
-            Trip::FollowingError => 0x80,
+            Trip::FollowingError | Trip::PositionLimit => 0x80,
         };
         self.trip = Some(trip);
         self.error_code = trip.emcy_code();
@@ -758,6 +781,7 @@ impl Drive {
     /// A fault: fault reaction (a controlled stop where the hardware allows) and then Fault.
     fn enter_fault(&mut self, trip: Trip, now: Micros, out: &mut Vec<CanFrame>) {
         self.set_error(trip, out);
+        self.forget_torque();
         let moving = matches!(
             self.state,
             Cia402State::OperationEnabled | Cia402State::QuickStopActive
@@ -773,6 +797,7 @@ impl Drive {
     /// A watchdog: quick stop, EMCY, and wait for the master.
     fn trip_quick_stop(&mut self, trip: Trip, out: &mut Vec<CanFrame>) {
         self.set_error(trip, out);
+        self.forget_torque();
         self.state = Cia402State::QuickStopActive;
     }
 
@@ -849,6 +874,15 @@ impl Drive {
             self.trip_quick_stop(Trip::HeartbeatLost, out);
             return;
         }
+        if self.mode == MODE_CST {
+            // No position demand to follow; the software limits still hold.
+            let c = self.sense.counts;
+            if c < self.limits.0 || c > self.limits.1 {
+                self.limit_active = true;
+                self.trip_quick_stop(Trip::PositionLimit, out);
+            }
+            return;
+        }
         let error = (counts_to_rad(self.sense.counts) - self.servo.demand).abs();
         self.following_error = error > counts_to_rad(self.following_window as i32);
         if self.following_error {
@@ -879,6 +913,30 @@ impl Drive {
         let q = counts_to_rad(self.sense.counts);
         let vmax = self.spec.max_speed;
         let actuation = match self.state {
+            S::OperationEnabled if drivable && self.mode == MODE_CST => {
+                // CST: the target torque, within the motor's peak torque, and
+                // none that would drive the joint past its speed limit. The
+                // demand tracks the joint so that a quick stop ramps down from
+                // where it moves.
+                self.servo.demand = q;
+                self.servo.demand_velocity = self.servo.velocity.clamp(-vmax, vmax);
+                self.servo.integral = 0.0;
+                let peak = self.spec.peak_torque;
+                let mut torque = if now.saturating_sub(self.enabled_at) >= BRAKE_DELAY_US {
+                    (f64::from(self.target_torque) / 1000.0 * self.spec.rated_torque)
+                        .clamp(-peak, peak)
+                } else {
+                    0.0
+                };
+                if self.servo.velocity.abs() >= vmax && torque * self.servo.velocity > 0.0 {
+                    torque = 0.0;
+                }
+                self.target_reached = true;
+                Actuation {
+                    torque,
+                    brake: false,
+                }
+            }
             S::OperationEnabled if drivable => {
                 if now.saturating_sub(self.enabled_at) >= BRAKE_DELAY_US {
                     // CSP: interpolate between the last two targets over the
@@ -1057,6 +1115,7 @@ impl ObjectDictionary for Dictionary<'_> {
             (od::STATUSWORD, 0) => u16v(d.statusword().0),
             (od::MODES_OF_OPERATION, 0) => vec![d.mode as u8],
             (od::MODES_OF_OPERATION_DISPLAY, 0) => vec![d.mode as u8],
+            (TARGET_TORQUE, 0) => d.torque_written.to_le_bytes().to_vec(),
             (od::POSITION_ACTUAL, 0) => i32v(d.sense.counts),
             (od::FOLLOWING_ERROR_WINDOW, 0) => u32v(d.following_window),
             (od::VELOCITY_ACTUAL, 0) => i32v(d.velocity_counts()),
@@ -1091,6 +1150,7 @@ impl ObjectDictionary for Dictionary<'_> {
                 | (od::SOFTWARE_POSITION_LIMIT, 1)
                 | (od::SOFTWARE_POSITION_LIMIT, 2)
                 | (TPDO2_COMMUNICATION, 2)
+                | (TARGET_TORQUE, 0)
         );
         if !writable {
             return Err(sdo_abort::READ_ONLY);
@@ -1117,10 +1177,30 @@ impl ObjectDictionary for Dictionary<'_> {
                 d.apply_controlword(u16v(), now, &mut self.out);
             }
             (od::MODES_OF_OPERATION, 0) => {
-                if data[0] as i8 != MODE_CSP {
+                let mode = data[0] as i8;
+                if !matches!(mode, MODE_CSP | MODE_CST) {
                     return Err(sdo_abort::VALUE_RANGE);
                 }
-                d.mode = MODE_CSP;
+                // No change of mode while the motor is driven.
+                if mode != d.mode
+                    && matches!(
+                        d.state,
+                        Cia402State::OperationEnabled
+                            | Cia402State::QuickStopActive
+                            | Cia402State::FaultReactionActive
+                    )
+                {
+                    return Err(ABORT_DEVICE_STATE);
+                }
+                d.mode = mode;
+            }
+            (TARGET_TORQUE, 0) => {
+                let v = i16::from_le_bytes([data[0], data[1]]);
+                let max = d.spec.peak_torque / d.spec.rated_torque * 1000.0;
+                if f64::from(v).abs() > max {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                d.torque_written = v;
             }
             (od::FOLLOWING_ERROR_WINDOW, 0) => {
                 let v = u32v();
@@ -1159,6 +1239,10 @@ impl ObjectDictionary for Dictionary<'_> {
 
 /// TPDO2 mapping record (0x1A01).
 const TPDO2_MAPPING: u16 = 0x1A01;
+/// Target torque (0x6071), i16 in ‰ of the rated torque (0x6076), for CST.
+const TARGET_TORQUE: u16 = 0x6071;
+/// SDO abort: the data cannot be stored because of the device's present state (CiA 301).
+const ABORT_DEVICE_STATE: u32 = 0x0800_0022;
 /// TPDO1 communication parameters (0x1800): COB-ID and transmission type (1, every SYNC).
 const TPDO1_COMMUNICATION: u16 = 0x1800;
 /// TPDO2 communication parameters (0x1801): COB-ID and transmission type (writable).
@@ -1177,6 +1261,7 @@ const OBJECTS: &[u16] = &[
     TPDO2_MAPPING,
     TPDO1_COMMUNICATION,
     TPDO2_COMMUNICATION,
+    TARGET_TORQUE,
     od::MODULE,
     od::ERROR_CODE,
     od::CONTROLWORD,
@@ -1888,6 +1973,89 @@ mod tests {
                 sub: 1,
                 data: 0x282u32.to_le_bytes().to_vec()
             }
+        );
+    }
+
+    #[test]
+    fn cyclic_synchronous_torque_applies_0x6071_within_the_limits() {
+        let mut b = Bench::new();
+        b.frame(NmtCommand::Start.frame(0));
+        b.cycle(0x06, 1000);
+        b.cycle(0x07, 1000);
+        let write = |b: &mut Bench, index: u16, data: Vec<u8>| {
+            b.sdo(SdoRequest::Download {
+                index,
+                sub: 0,
+                data,
+            })
+        };
+        let abort = |index, code| SdoResponse::Abort {
+            index,
+            sub: 0,
+            code,
+        };
+        assert_eq!(
+            write(&mut b, 0x6060, vec![MODE_CST as u8]),
+            SdoResponse::Download {
+                index: 0x6060,
+                sub: 0
+            }
+        );
+        assert_eq!(
+            b.sdo(SdoRequest::Upload {
+                index: 0x6061,
+                sub: 0
+            }),
+            SdoResponse::Upload {
+                index: 0x6061,
+                sub: 0,
+                data: vec![10]
+            }
+        );
+        // Over the peak torque (160 of 90 N·m rated: 1777 ‰): value range.
+        assert_eq!(
+            write(&mut b, 0x6071, 1800i16.to_le_bytes().to_vec()),
+            abort(0x6071, sdo_abort::VALUE_RANGE)
+        );
+        // Half the rated torque, 45 N·m, taken at the next SYNC.
+        write(&mut b, 0x6071, 500i16.to_le_bytes().to_vec());
+        b.sense.brake_engaged = false;
+        b.cycle(0x0F, 1000);
+        assert_eq!(b.drive.state(), Cia402State::OperationEnabled);
+        assert_eq!(
+            write(&mut b, 0x6060, vec![MODE_CSP as u8]),
+            abort(0x6060, ABORT_DEVICE_STATE),
+            "no change of mode while enabled"
+        );
+        b.cycle(0x0F, 1000);
+        let a = b.drive.step(b.now, 0.0005, b.sense, &mut Vec::new());
+        assert_eq!(a.torque, 0.0, "no torque while the brake opens");
+        b.advance(10_000);
+        let a = b.drive.step(b.now + 500, 0.0005, b.sense, &mut Vec::new());
+        assert!(!a.brake);
+        assert!((a.torque - 45.0).abs() < 1e-9, "torque {}", a.torque);
+        assert_ne!(b.drive.statusword().0 & Statusword::FOLLOWING_TARGET, 0);
+        // Leaving the software limits is a quick stop with EMCY 0x8612, and the torque target is forgotten.
+        b.sense.counts = b.drive.limits.1 + 10;
+        let mut out = Vec::new();
+        b.drive.step(b.now + 1000, 0.0005, b.sense, &mut out);
+        assert_eq!(b.drive.state(), Cia402State::QuickStopActive);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::POSITION_LIMIT]);
+        assert_eq!(b.drive.trip(), Some(Trip::PositionLimit));
+        assert_eq!(
+            b.sdo(SdoRequest::Upload {
+                index: 0x6071,
+                sub: 0
+            }),
+            SdoResponse::Upload {
+                index: 0x6071,
+                sub: 0,
+                data: vec![0, 0]
+            }
+        );
+        assert_eq!(
+            write(&mut b, 0x6060, vec![3]),
+            abort(0x6060, sdo_abort::VALUE_RANGE)
         );
     }
 
