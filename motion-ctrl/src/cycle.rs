@@ -105,6 +105,10 @@ struct NodeState {
     /// drives sample at SYNC instants one period apart, and TPDO2 (which
     /// carries the drive's own velocity) comes only every 100 ms.
     prev_position: Option<i32>,
+    /// Bus periods since `prev_position` was sampled, this cycle's included.
+    periods_since_sample: u32,
+    /// The last velocity differenced, counts/s, kept through a cycle whose TPDO1 was lost.
+    velocity_counts: f64,
     /// Last EMCY code (0 none), shown in the joint's drive error register.
     error_code: u16,
     /// Target of mode 0 (hold): the position latched when the drive became enabled, then the last commanded.
@@ -506,6 +510,7 @@ impl Cycle {
                 all_enabled = false;
                 all_reached = false;
                 n.prev_position = None;
+                n.velocity_counts = 0.0;
                 continue;
             };
             let sw = Statusword(t.statusword);
@@ -514,10 +519,21 @@ impl Cycle {
             any_enabled |= state == Cia402State::OperationEnabled;
             any_quick_stop |= state == Cia402State::QuickStopActive;
             all_reached &= t.statusword & Statusword::TARGET_REACHED != 0;
-            let velocity_counts = n.prev_position.map_or(0.0, |p| {
-                f64::from(t.position_actual.wrapping_sub(p)) / period_s
-            });
-            n.prev_position = Some(t.position_actual);
+            // A new sample this cycle: the travel since the last one over the
+            // bus periods between them (a lost TPDO1 or a skipped period makes
+            // more than one); without one the last velocity holds.
+            n.periods_since_sample = n
+                .periods_since_sample
+                .saturating_add(u32::from(input.periods.max(1)));
+            if input.nodes[j].tpdo1.is_some() {
+                n.velocity_counts = n.prev_position.map_or(0.0, |p| {
+                    f64::from(t.position_actual.wrapping_sub(p))
+                        / (period_s * f64::from(n.periods_since_sample))
+                });
+                n.prev_position = Some(t.position_actual);
+                n.periods_since_sample = 0;
+            }
+            let velocity_counts = n.velocity_counts;
             let torque =
                 i64::from(t.torque_actual) * i64::from(input.nodes[j].rated_torque_mnm) / 1000;
             *jf = JointFeedback {
@@ -993,5 +1009,14 @@ mod tests {
         r.step();
         assert!((r.out.feedback.joints[0].velocity - expected).abs() <= 1);
         assert_eq!(r.out.feedback.joints[0].drive_error, 0x4210);
+        r.input.nodes[0].tpdo2 = None;
+        // A lost TPDO1 holds the velocity; the next sample spans two periods.
+        r.silent[0] = true;
+        r.drives[0].position += 200;
+        r.step();
+        assert!((r.out.feedback.joints[0].velocity - expected).abs() <= 1);
+        r.silent[0] = false;
+        r.step();
+        assert!((r.out.feedback.joints[0].velocity - expected).abs() <= 1);
     }
 }
