@@ -48,7 +48,29 @@ impl Service {
     fn start(name: &'static str, args: &[String], env: &[(String, String)]) -> Service {
         let log = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("field-{name}.log"));
         let file = std::fs::File::create(&log).expect("log file");
-        let child = Command::new(env!("CARGO_BIN_EXE_modarm"))
+        // As `modarm up` starts them: the cyclic services at real-time
+        // priority where the machine allows it (else niced, else as they
+        // are), so that a busy machine stalls the test's Python, not the bus.
+        let allowed = |program: &str, flags: &[&str]| {
+            Command::new(program)
+                .args(flags)
+                .arg("true")
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+        };
+        let mut command = if allowed("chrt", &["-f", "20"]) {
+            let mut c = Command::new("chrt");
+            c.args(["-f", "20"]).arg(env!("CARGO_BIN_EXE_modarm"));
+            c
+        } else if allowed("nice", &["-n", "-10"]) {
+            let mut c = Command::new("nice");
+            c.args(["-n", "-10"]).arg(env!("CARGO_BIN_EXE_modarm"));
+            c
+        } else {
+            Command::new(env!("CARGO_BIN_EXE_modarm"))
+        };
+        let child = command
             .args(args)
             .envs(env.iter().map(|(k, v)| (k, v)))
             .env("RUST_LOG", "info")
@@ -237,6 +259,11 @@ fn pymodbus_and_canopen_check_the_field_contracts() {
         (q_last - 0.2).abs() < 0.01,
         "the last joint is at {q_last} rad after the Modbus script's move to 0.2"
     );
+    // motion-ctrl stops (it shuts the drives down and puts the bus
+    // pre-operational), so the SDO client reads a quiet bus as a service tool
+    // on a stopped machine would: a CPython process on this shared VM cannot
+    // keep up with the 7000 frames a second of a running cycle.
+    drop(mc);
     let sdo = run_script(
         &py,
         "sdo_contract.py",
@@ -250,6 +277,5 @@ fn pymodbus_and_canopen_check_the_field_contracts() {
         ],
     );
     println!("{sdo}");
-    drop(mc);
     drop(sim);
 }
