@@ -8,7 +8,7 @@
 use proto::canopen::{
     counts_to_rad, emcy_code, od, rad_to_counts, sdo_abort, CanFrame, Cia402State, Cob,
     Controlword, DeviceCommand, Emcy, NmtCommand, NmtState, Rpdo1, Statusword, Tpdo1, Tpdo2,
-    COUNTS_PER_REV, MODE_CSP,
+    COUNTS_PER_REV, MODE_CSP, MODE_CST,
 };
 
 use crate::sdo::{ObjectDictionary, SdoServer};
@@ -22,8 +22,9 @@ pub const MASTER_NODE: u8 = 127;
 pub const DEVICE_TYPE: u32 = 0x0002_0192;
 /// Vendor id in 0x1018 sub 1 ("MAR").
 pub const VENDOR_ID: u32 = 0x004D_4152;
-/// TPDO2 goes out on every this many SYNCs.
-pub const TPDO2_EVERY: u32 = 10;
+/// TPDO2 goes out on every this many SYNCs until a master writes its
+/// transmission type (0x1801 sub 2); motion-ctrl makes it 100 ms.
+pub const TPDO2_EVERY: u8 = 10;
 /// Plant steps the torque filter can average over.
 const TORQUE_RING: usize = 16;
 /// Without a SYNC for this long, µs, the torque filter's output follows every step.
@@ -182,6 +183,8 @@ pub enum Trip {
     HeartbeatLost,
     /// The position lagged the demand by more than 0x6065.
     FollowingError,
+    /// In cyclic synchronous torque the joint left its software position limits (0x607D).
+    PositionLimit,
 }
 
 impl Trip {
@@ -192,6 +195,7 @@ impl Trip {
             Trip::RpdoTimeout => emcy_code::RPDO_TIMEOUT,
             Trip::HeartbeatLost => emcy_code::HEARTBEAT,
             Trip::FollowingError => emcy_code::FOLLOWING_ERROR,
+            Trip::PositionLimit => emcy_code::POSITION_LIMIT,
         }
     }
 
@@ -205,6 +209,7 @@ impl Trip {
             Trip::RpdoTimeout => "rpdo_timeout",
             Trip::HeartbeatLost => "heartbeat_lost",
             Trip::FollowingError => "following_error",
+            Trip::PositionLimit => "position_limit",
         }
     }
 }
@@ -277,14 +282,20 @@ pub struct Drive {
     enabled_at: Micros,
     /// SYNCs counted in Operational, to send TPDO2 every Nth.
     syncs: u32,
+    /// TPDO2's transmission type (0x1801 sub 2): every this many SYNCs, 1–240.
+    tpdo2_every: u8,
     /// Heartbeat producer time (0x1017), ms; 0 disables it.
     heartbeat_ms: u16,
     /// When the last heartbeat was sent.
     last_heartbeat: Micros,
     /// Heartbeat consumer entry (0x1016 sub 1): node << 16 | time ms.
     consumer: u32,
-    /// Modes of operation (0x6060); only CSP is supported.
+    /// Modes of operation (0x6060): cyclic synchronous position (8) or torque (10).
     mode: i8,
+    /// Target torque (0x6071), ‰ of rated, as written; taken at the next SYNC.
+    torque_written: i16,
+    /// Target torque in force (CST), ‰ of rated: the value written, from the SYNC after it.
+    target_torque: i16,
     /// Following error window (0x6065), counts.
     following_window: u32,
     /// Software position limits (0x607D), counts.
@@ -354,7 +365,10 @@ impl Drive {
             heartbeat_ms: DEFAULT_HEARTBEAT_MS,
             last_heartbeat: 0,
             consumer: DEFAULT_CONSUMER,
+            tpdo2_every: TPDO2_EVERY,
             mode: MODE_CSP,
+            torque_written: 0,
+            target_torque: 0,
             following_window: DEFAULT_FOLLOWING_WINDOW,
             limits,
             error_code: 0,
@@ -589,6 +603,8 @@ impl Drive {
             }
         }
         self.last_sync = Some(now);
+        // CST: a target torque takes effect at the SYNC, as an RPDO's would.
+        self.target_torque = self.torque_written;
         if let Some(r) = self.pending.take() {
             self.apply_controlword(r.controlword, now, out);
             if self.state == Cia402State::OperationEnabled && self.enabled_at != now {
@@ -605,7 +621,11 @@ impl Drive {
             .frame(node),
         );
         self.syncs = self.syncs.wrapping_add(1);
-        if self.syncs.is_multiple_of(TPDO2_EVERY) {
+        // Every Nth SYNC, in the phase of the node id: drives started by one
+        // NMT command then send their TPDO2s in different cycles, not all in
+        // one (what CiA 301's SYNC start value does with a SYNC counter,
+        // which this bus's SYNC does not carry).
+        if (self.syncs + u32::from(node)).is_multiple_of(u32::from(self.tpdo2_every)) {
             out.push(
                 Tpdo2 {
                     velocity_actual: self.velocity_counts(),
@@ -679,7 +699,9 @@ impl Drive {
             (S::SwitchOnDisabled, C::Shutdown) if powered => S::ReadyToSwitchOn,
             (S::ReadyToSwitchOn, C::SwitchOn) if powered => S::SwitchedOn,
             (S::ReadyToSwitchOn, C::DisableVoltage | C::QuickStop) => S::SwitchOnDisabled,
-            (S::SwitchedOn, C::EnableOperation) if self.mode == MODE_CSP => S::OperationEnabled,
+            (S::SwitchedOn, C::EnableOperation) if matches!(self.mode, MODE_CSP | MODE_CST) => {
+                S::OperationEnabled
+            }
             (S::SwitchedOn, C::Shutdown) => S::ReadyToSwitchOn,
             (S::SwitchedOn, C::DisableVoltage | C::QuickStop) => S::SwitchOnDisabled,
             (S::OperationEnabled, C::SwitchOn) => S::SwitchedOn,
@@ -688,7 +710,8 @@ impl Drive {
             (S::OperationEnabled, C::QuickStop) => S::QuickStopActive,
             // Transition 16 (quick stop → enabled) is not offered: after a
             // quick stop nothing resumes without a fresh enable sequence.
-            (S::QuickStopActive, C::DisableVoltage | C::Shutdown) => S::SwitchOnDisabled,
+            // Transition 12: only Disable voltage leaves quick stop active.
+            (S::QuickStopActive, C::DisableVoltage) => S::SwitchOnDisabled,
             (s, _) => s,
         };
         if next == self.state {
@@ -713,7 +736,16 @@ impl Drive {
         if self.state == S::QuickStopActive && next == S::SwitchOnDisabled && self.trip.is_some() {
             self.clear_error(out);
         }
+        if self.state == S::OperationEnabled {
+            // A torque target never outlives the enable it was meant for.
+            self.forget_torque();
+        }
         self.state = next;
+    }
+
+    fn forget_torque(&mut self) {
+        self.torque_written = 0;
+        self.target_torque = 0;
     }
 
     fn clear_error(&mut self, out: &mut Vec<CanFrame>) {
@@ -738,7 +770,7 @@ impl Drive {
         let bits = match trip {
             Trip::Condition(c) => c.error_register(),
             Trip::RpdoTimeout | Trip::HeartbeatLost => 0x10,
-            Trip::FollowingError => 0x80,
+            Trip::FollowingError | Trip::PositionLimit => 0x80,
         };
         self.trip = Some(trip);
         self.error_code = trip.emcy_code();
@@ -749,6 +781,7 @@ impl Drive {
     /// A fault: fault reaction (a controlled stop where the hardware allows) and then Fault.
     fn enter_fault(&mut self, trip: Trip, now: Micros, out: &mut Vec<CanFrame>) {
         self.set_error(trip, out);
+        self.forget_torque();
         let moving = matches!(
             self.state,
             Cia402State::OperationEnabled | Cia402State::QuickStopActive
@@ -764,6 +797,7 @@ impl Drive {
     /// A watchdog: quick stop, EMCY, and wait for the master.
     fn trip_quick_stop(&mut self, trip: Trip, out: &mut Vec<CanFrame>) {
         self.set_error(trip, out);
+        self.forget_torque();
         self.state = Cia402State::QuickStopActive;
     }
 
@@ -840,6 +874,15 @@ impl Drive {
             self.trip_quick_stop(Trip::HeartbeatLost, out);
             return;
         }
+        if self.mode == MODE_CST {
+            // No position demand to follow; the software limits still hold.
+            let c = self.sense.counts;
+            if c < self.limits.0 || c > self.limits.1 {
+                self.limit_active = true;
+                self.trip_quick_stop(Trip::PositionLimit, out);
+            }
+            return;
+        }
         let error = (counts_to_rad(self.sense.counts) - self.servo.demand).abs();
         self.following_error = error > counts_to_rad(self.following_window as i32);
         if self.following_error {
@@ -870,6 +913,30 @@ impl Drive {
         let q = counts_to_rad(self.sense.counts);
         let vmax = self.spec.max_speed;
         let actuation = match self.state {
+            S::OperationEnabled if drivable && self.mode == MODE_CST => {
+                // CST: the target torque, within the motor's peak torque, and
+                // none that would drive the joint past its speed limit. The
+                // demand tracks the joint so that a quick stop ramps down from
+                // where it moves.
+                self.servo.demand = q;
+                self.servo.demand_velocity = self.servo.velocity.clamp(-vmax, vmax);
+                self.servo.integral = 0.0;
+                let peak = self.spec.peak_torque;
+                let mut torque = if now.saturating_sub(self.enabled_at) >= BRAKE_DELAY_US {
+                    (f64::from(self.target_torque) / 1000.0 * self.spec.rated_torque)
+                        .clamp(-peak, peak)
+                } else {
+                    0.0
+                };
+                if self.servo.velocity.abs() >= vmax && torque * self.servo.velocity > 0.0 {
+                    torque = 0.0;
+                }
+                self.target_reached = true;
+                Actuation {
+                    torque,
+                    brake: false,
+                }
+            }
             S::OperationEnabled if drivable => {
                 if now.saturating_sub(self.enabled_at) >= BRAKE_DELAY_US {
                     // CSP: interpolate between the last two targets over the
@@ -1029,6 +1096,12 @@ impl ObjectDictionary for Dictionary<'_> {
             (od::TPDO1_MAPPING, 1) => u32v(0x6041_0010),
             (od::TPDO1_MAPPING, 2) => u32v(0x6064_0020),
             (od::TPDO1_MAPPING, 3) => u32v(0x6077_0010),
+            (TPDO1_COMMUNICATION, 0) => u8v(2),
+            (TPDO1_COMMUNICATION, 1) => u32v(u32::from(proto::canopen::cob::tpdo1(s.node))),
+            (TPDO1_COMMUNICATION, 2) => u8v(1),
+            (TPDO2_COMMUNICATION, 0) => u8v(2),
+            (TPDO2_COMMUNICATION, 1) => u32v(u32::from(proto::canopen::cob::tpdo2(s.node))),
+            (TPDO2_COMMUNICATION, 2) => u8v(d.tpdo2_every),
             (TPDO2_MAPPING, 0) => u8v(2),
             (TPDO2_MAPPING, 1) => u32v(0x606C_0020),
             (TPDO2_MAPPING, 2) => u32v(0x603F_0010),
@@ -1042,6 +1115,7 @@ impl ObjectDictionary for Dictionary<'_> {
             (od::STATUSWORD, 0) => u16v(d.statusword().0),
             (od::MODES_OF_OPERATION, 0) => vec![d.mode as u8],
             (od::MODES_OF_OPERATION_DISPLAY, 0) => vec![d.mode as u8],
+            (TARGET_TORQUE, 0) => d.torque_written.to_le_bytes().to_vec(),
             (od::POSITION_ACTUAL, 0) => i32v(d.sense.counts),
             (od::FOLLOWING_ERROR_WINDOW, 0) => u32v(d.following_window),
             (od::VELOCITY_ACTUAL, 0) => i32v(d.velocity_counts()),
@@ -1075,6 +1149,8 @@ impl ObjectDictionary for Dictionary<'_> {
                 | (od::TARGET_POSITION, 0)
                 | (od::SOFTWARE_POSITION_LIMIT, 1)
                 | (od::SOFTWARE_POSITION_LIMIT, 2)
+                | (TPDO2_COMMUNICATION, 2)
+                | (TARGET_TORQUE, 0)
         );
         if !writable {
             return Err(sdo_abort::READ_ONLY);
@@ -1089,15 +1165,42 @@ impl ObjectDictionary for Dictionary<'_> {
         match (index, sub) {
             (od::CONSUMER_HEARTBEAT, 1) => d.consumer = u32v(),
             (od::PRODUCER_HEARTBEAT, 0) => d.heartbeat_ms = u16v(),
+            (TPDO2_COMMUNICATION, 2) => {
+                // Synchronous every Nth SYNC (CiA 301 types 1–240) only.
+                if !(1..=240).contains(&data[0]) {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                d.tpdo2_every = data[0];
+            }
             (od::CONTROLWORD, 0) => {
                 let now = self.now;
                 d.apply_controlword(u16v(), now, &mut self.out);
             }
             (od::MODES_OF_OPERATION, 0) => {
-                if data[0] as i8 != MODE_CSP {
+                let mode = data[0] as i8;
+                if !matches!(mode, MODE_CSP | MODE_CST) {
                     return Err(sdo_abort::VALUE_RANGE);
                 }
-                d.mode = MODE_CSP;
+                // No change of mode while the motor is driven.
+                if mode != d.mode
+                    && matches!(
+                        d.state,
+                        Cia402State::OperationEnabled
+                            | Cia402State::QuickStopActive
+                            | Cia402State::FaultReactionActive
+                    )
+                {
+                    return Err(ABORT_DEVICE_STATE);
+                }
+                d.mode = mode;
+            }
+            (TARGET_TORQUE, 0) => {
+                let v = i16::from_le_bytes([data[0], data[1]]);
+                let max = d.spec.peak_torque / d.spec.rated_torque * 1000.0;
+                if f64::from(v).abs() > max {
+                    return Err(sdo_abort::VALUE_RANGE);
+                }
+                d.torque_written = v;
             }
             (od::FOLLOWING_ERROR_WINDOW, 0) => {
                 let v = u32v();
@@ -1136,6 +1239,14 @@ impl ObjectDictionary for Dictionary<'_> {
 
 /// TPDO2 mapping record (0x1A01).
 const TPDO2_MAPPING: u16 = 0x1A01;
+/// Target torque (0x6071), i16 in ‰ of the rated torque (0x6076), for CST.
+const TARGET_TORQUE: u16 = 0x6071;
+/// SDO abort: the data cannot be stored because of the device's present state (CiA 301).
+const ABORT_DEVICE_STATE: u32 = 0x0800_0022;
+/// TPDO1 communication parameters (0x1800): COB-ID and transmission type (1, every SYNC).
+const TPDO1_COMMUNICATION: u16 = 0x1800;
+/// TPDO2 communication parameters (0x1801): COB-ID and transmission type (writable).
+const TPDO2_COMMUNICATION: u16 = 0x1801;
 
 /// Every object index the dictionary holds, to tell "no sub-index" from "no object".
 const OBJECTS: &[u16] = &[
@@ -1148,6 +1259,9 @@ const OBJECTS: &[u16] = &[
     od::RPDO1_MAPPING,
     od::TPDO1_MAPPING,
     TPDO2_MAPPING,
+    TPDO1_COMMUNICATION,
+    TPDO2_COMMUNICATION,
+    TARGET_TORQUE,
     od::MODULE,
     od::ERROR_CODE,
     od::CONTROLWORD,
@@ -1353,34 +1467,221 @@ mod tests {
         assert!(!a.brake, "the brake opens in operation enabled");
     }
 
+    /// What is done to a drive in one row of the transition table.
+    #[derive(Debug, Clone, Copy)]
+    enum Stimulus {
+        /// Power on: the drive object is created and initialises.
+        PowerOn,
+        /// Initialisation completes: the boot.
+        Boot,
+        /// Controlwords, one per SYNC (RPDO1), the last one the row's command.
+        Controlwords(&'static [u16]),
+        /// A fault (overtemperature) appears.
+        Fault,
+        /// The fault reaction completes: the brake holds and a plant step runs.
+        ReactionDone,
+        /// Fault reset (0x80) in Fault, its bit 7 already high in the
+        /// controlword before the fault (enabled with 0x8F): no rising edge.
+        ResetHeldHigh,
+    }
+
+    /// A bench whose drive is in `state`, reached the way a master reaches it.
+    fn bench_in(state: Cia402State) -> Bench {
+        use Cia402State as S;
+        let mut b = Bench::new();
+        b.frame(NmtCommand::Start.frame(0));
+        let walk: &[u16] = match state {
+            S::SwitchOnDisabled => &[],
+            S::ReadyToSwitchOn => &[0x06],
+            S::SwitchedOn => &[0x06, 0x07],
+            S::OperationEnabled | S::FaultReactionActive | S::Fault => &[0x06, 0x07, 0x0F],
+            S::QuickStopActive => &[0x06, 0x07, 0x0F, 0x02],
+            S::NotReadyToSwitchOn => unreachable!("before the boot: see PowerOn"),
+        };
+        for cw in walk {
+            b.cycle(*cw, 1000);
+        }
+        if matches!(state, S::FaultReactionActive | S::Fault) {
+            b.sense.brake_engaged = false;
+            b.drive
+                .set_condition(Condition::Overtemperature, true, b.now, &mut Vec::new());
+            b.drive
+                .set_condition(Condition::Overtemperature, false, b.now, &mut Vec::new());
+        }
+        if state == S::Fault {
+            b.sense.brake_engaged = true;
+            b.advance(500);
+        }
+        assert_eq!(b.drive.state(), state, "bench_in({state:?})");
+        b
+    }
+
+    /// The statusword pattern of each state, as CiA 402 tabulates it: (mask, value) of bits 0–6.
+    fn statusword_pattern(state: Cia402State) -> (u16, u16) {
+        use Cia402State as S;
+        match state {
+            S::NotReadyToSwitchOn => (0x4F, 0x00),
+            S::SwitchOnDisabled => (0x4F, 0x40),
+            S::ReadyToSwitchOn => (0x6F, 0x21),
+            S::SwitchedOn => (0x6F, 0x23),
+            S::OperationEnabled => (0x6F, 0x27),
+            S::QuickStopActive => (0x6F, 0x07),
+            S::FaultReactionActive => (0x4F, 0x0F),
+            S::Fault => (0x4F, 0x08),
+        }
+    }
+
     #[test]
     fn transitions_follow_the_cia402_table() {
         use Cia402State as S;
-        // (commands to reach the state, command, expected state)
-        let table: &[(&[u16], u16, S)] = &[
-            (&[], 0x07, S::SwitchOnDisabled),
-            (&[], 0x0F, S::SwitchOnDisabled),
-            (&[0x06], 0x00, S::SwitchOnDisabled),
-            (&[0x06], 0x02, S::SwitchOnDisabled),
-            (&[0x06], 0x0F, S::ReadyToSwitchOn),
-            (&[0x06, 0x07], 0x06, S::ReadyToSwitchOn),
-            (&[0x06, 0x07], 0x00, S::SwitchOnDisabled),
-            (&[0x06, 0x07, 0x0F], 0x07, S::SwitchedOn),
-            (&[0x06, 0x07, 0x0F], 0x06, S::ReadyToSwitchOn),
-            (&[0x06, 0x07, 0x0F], 0x00, S::SwitchOnDisabled),
-            (&[0x06, 0x07, 0x0F], 0x02, S::QuickStopActive),
-            (&[0x06, 0x07, 0x0F, 0x02], 0x0F, S::QuickStopActive),
-            (&[0x06, 0x07, 0x0F, 0x02], 0x00, S::SwitchOnDisabled),
-            (&[0x06, 0x07, 0x0F, 0x02], 0x06, S::SwitchOnDisabled),
+        use Stimulus::*;
+        // CiA 402's power state machine, one row per transition (its number
+        // from the profile, None for a command that must change nothing),
+        // from state, stimulus, to state. Controlwords: 0x06 shutdown, 0x07
+        // switch on / disable operation, 0x0F enable operation, 0x00 disable
+        // voltage, 0x02 quick stop, 0x80 fault reset (rising edge of bit 7).
+        #[rustfmt::skip]
+        let table: &[(Option<u8>, S, Stimulus, S)] = &[
+            (Some(0),  S::NotReadyToSwitchOn,  PowerOn,                       S::NotReadyToSwitchOn),
+            (Some(1),  S::NotReadyToSwitchOn,  Boot,                          S::SwitchOnDisabled),
+            (Some(2),  S::SwitchOnDisabled,    Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (Some(3),  S::ReadyToSwitchOn,     Controlwords(&[0x07]),         S::SwitchedOn),
+            (Some(4),  S::SwitchedOn,          Controlwords(&[0x0F]),         S::OperationEnabled),
+            (Some(5),  S::OperationEnabled,    Controlwords(&[0x07]),         S::SwitchedOn),
+            (Some(6),  S::SwitchedOn,          Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (Some(7),  S::ReadyToSwitchOn,     Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            (Some(7),  S::ReadyToSwitchOn,     Controlwords(&[0x02]),         S::SwitchOnDisabled),
+            (Some(8),  S::OperationEnabled,    Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (Some(9),  S::OperationEnabled,    Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            (Some(10), S::SwitchedOn,          Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            (Some(10), S::SwitchedOn,          Controlwords(&[0x02]),         S::SwitchOnDisabled),
+            (Some(11), S::OperationEnabled,    Controlwords(&[0x02]),         S::QuickStopActive),
+            (Some(12), S::QuickStopActive,     Controlwords(&[0x00]),         S::SwitchOnDisabled),
+            // With nothing to stop (power stage off) the reaction is over at
+            // once: 13 and 14 in one step.
+            (Some(13), S::SwitchOnDisabled,    Fault,                         S::Fault),
+            (Some(13), S::SwitchedOn,          Fault,                         S::Fault),
+            (Some(13), S::OperationEnabled,    Fault,                         S::FaultReactionActive),
+            (Some(13), S::QuickStopActive,     Fault,                         S::FaultReactionActive),
+            (Some(14), S::FaultReactionActive, ReactionDone,                  S::Fault),
+            (Some(15), S::Fault,               Controlwords(&[0x00, 0x80]),   S::SwitchOnDisabled),
+            (Some(15), S::Fault,               Controlwords(&[0x80]),         S::SwitchOnDisabled),
+            // Commands that do not apply in the state change nothing.
+            (None,     S::SwitchOnDisabled,    Controlwords(&[0x07]),         S::SwitchOnDisabled),
+            (None,     S::SwitchOnDisabled,    Controlwords(&[0x0F]),         S::SwitchOnDisabled),
+            (None,     S::SwitchOnDisabled,    Controlwords(&[0x02]),         S::SwitchOnDisabled),
+            (None,     S::ReadyToSwitchOn,     Controlwords(&[0x0F]),         S::ReadyToSwitchOn),
+            (None,     S::ReadyToSwitchOn,     Controlwords(&[0x06]),         S::ReadyToSwitchOn),
+            (None,     S::SwitchedOn,          Controlwords(&[0x07]),         S::SwitchedOn),
+            (None,     S::OperationEnabled,    Controlwords(&[0x0F]),         S::OperationEnabled),
+            // 16 (quick stop active → operation enabled) is not offered: after a
+            // quick stop nothing resumes without the whole enable sequence.
+            (None,     S::QuickStopActive,     Controlwords(&[0x0F]),         S::QuickStopActive),
+            (None,     S::QuickStopActive,     Controlwords(&[0x06]),         S::QuickStopActive),
+            (None,     S::QuickStopActive,     Controlwords(&[0x07]),         S::QuickStopActive),
+            (None,     S::QuickStopActive,     Controlwords(&[0x02]),         S::QuickStopActive),
+            (None,     S::Fault,               Controlwords(&[0x06, 0x07, 0x0F, 0x00]), S::Fault),
+            // Fault reset acts on the rising edge only, and not while the cause lasts.
+            (None,     S::Fault,               ResetHeldHigh,                 S::Fault),
+            (None,     S::FaultReactionActive, Controlwords(&[0x80]),         S::FaultReactionActive),
         ];
-        for (path, cw, expected) in table {
-            let mut b = Bench::new();
-            b.frame(NmtCommand::Start.frame(0));
-            for c in path.iter() {
-                b.cycle(*c, 1000);
+        for &(number, from, stimulus, to) in table {
+            let what = format!("transition {number:?}: {from:?} + {stimulus:?}");
+            let (drive, frames) = match stimulus {
+                PowerOn => {
+                    let d = Drive::new(spec());
+                    assert!(!d.booted(), "{what}: no boot-up before initialisation");
+                    (d, Vec::new())
+                }
+                Boot => {
+                    let mut d = Drive::new(spec());
+                    let mut out = Vec::new();
+                    d.boot(0, &mut out);
+                    assert_eq!(out[0].payload(), &[0x00], "{what}: boot-up message");
+                    (d, out)
+                }
+                Controlwords(words) => {
+                    let mut b = bench_in(from);
+                    let mut frames = Vec::new();
+                    for w in words {
+                        frames = b.cycle(*w, 1000);
+                    }
+                    // The TPDO1 of the SYNC that applied the command carries the new state.
+                    let tpdo = frames
+                        .iter()
+                        .find(|f| f.can_id == 0x182)
+                        .unwrap_or_else(|| panic!("{what}: a TPDO1 at the SYNC"));
+                    let sw = Tpdo1::decode(tpdo).unwrap().statusword;
+                    assert_eq!(sw, b.drive.statusword().0, "{what}: TPDO1 statusword");
+                    (b.drive, frames)
+                }
+                Fault => {
+                    let mut b = bench_in(from);
+                    b.sense.brake_engaged =
+                        from != S::OperationEnabled && from != S::QuickStopActive;
+                    let mut out = Vec::new();
+                    b.drive
+                        .set_condition(Condition::Overtemperature, true, b.now, &mut out);
+                    assert_eq!(
+                        emcy_codes(&out),
+                        vec![emcy_code::OVERTEMPERATURE],
+                        "{what}: EMCY with the fault's code"
+                    );
+                    (b.drive, out)
+                }
+                ReactionDone => {
+                    let mut b = bench_in(from);
+                    b.sense.brake_engaged = true;
+                    let out = b.advance(500);
+                    (b.drive, out)
+                }
+                ResetHeldHigh => {
+                    let mut b = Bench::new();
+                    b.frame(NmtCommand::Start.frame(0));
+                    for cw in [0x06, 0x07, 0x8F] {
+                        b.cycle(cw, 1000);
+                    }
+                    assert_eq!(b.drive.state(), S::OperationEnabled, "{what}: 0x8F enables");
+                    b.drive
+                        .set_condition(Condition::Overtemperature, true, b.now, &mut Vec::new());
+                    b.drive.set_condition(
+                        Condition::Overtemperature,
+                        false,
+                        b.now,
+                        &mut Vec::new(),
+                    );
+                    b.advance(500);
+                    assert_eq!(b.drive.state(), from, "{what}");
+                    let out = b.cycle(0x80, 1000);
+                    (b.drive, out)
+                }
+            };
+            assert_eq!(drive.state(), to, "{what}");
+            let sw = drive.statusword().0;
+            let (mask, value) = statusword_pattern(to);
+            assert_eq!(sw & mask, value, "{what}: statusword {sw:#06x}");
+            assert_ne!(sw & Statusword::REMOTE, 0, "{what}: remote (bit 9)");
+            let voltage = matches!(
+                to,
+                S::ReadyToSwitchOn
+                    | S::SwitchedOn
+                    | S::OperationEnabled
+                    | S::QuickStopActive
+                    | S::FaultReactionActive
+            );
+            assert_eq!(
+                sw & Statusword::VOLTAGE_ENABLED != 0,
+                voltage,
+                "{what}: voltage enabled (bit 4) in {sw:#06x}"
+            );
+            if to == S::SwitchOnDisabled && from == S::Fault {
+                assert_eq!(
+                    emcy_codes(&frames),
+                    vec![emcy_code::NO_ERROR],
+                    "{what}: the reset clears the error with an EMCY 0000"
+                );
+                assert_eq!(drive.error_code(), 0, "{what}: 0x603F cleared");
             }
-            b.cycle(*cw, 1000);
-            assert_eq!(b.drive.state(), *expected, "{path:x?} then {cw:#x}");
         }
     }
 
@@ -1613,20 +1914,149 @@ mod tests {
     }
 
     #[test]
-    fn tpdo2_goes_out_on_every_tenth_sync() {
+    fn tpdo2_goes_out_on_every_nth_sync_in_the_phase_of_the_node() {
         let mut b = Bench::new();
         b.frame(NmtCommand::Start.frame(0));
-        let mut tpdo2 = 0;
-        for _ in 0..30 {
-            let out = b.frame(proto::canopen::sync_frame());
-            for f in &out {
-                if let Cob::Tpdo2(2) = Cob::of(f) {
-                    tpdo2 += 1;
-                    assert_eq!(Tpdo2::decode(f).unwrap().error_code, 0);
+        let tpdo2_syncs = |b: &mut Bench, n: u32| -> Vec<u32> {
+            let mut at = Vec::new();
+            for k in 1..=n {
+                let out = b.frame(proto::canopen::sync_frame());
+                for f in &out {
+                    if let Cob::Tpdo2(2) = Cob::of(f) {
+                        at.push(k);
+                        assert_eq!(Tpdo2::decode(f).unwrap().error_code, 0);
+                    }
                 }
             }
+            at
+        };
+        // Node 2, every 10th: SYNCs 8, 18, 28 (count + node id a multiple of 10).
+        assert_eq!(tpdo2_syncs(&mut b, 30), vec![8, 18, 28]);
+        // The master sets every 50th (0x1801 sub 2).
+        let r = b.sdo(SdoRequest::Download {
+            index: 0x1801,
+            sub: 2,
+            data: vec![50],
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Download {
+                index: 0x1801,
+                sub: 2
+            }
+        );
+        assert_eq!(tpdo2_syncs(&mut b, 100), vec![18, 68]);
+        for bad in [0u8, 241, 255] {
+            let r = b.sdo(SdoRequest::Download {
+                index: 0x1801,
+                sub: 2,
+                data: vec![bad],
+            });
+            assert_eq!(
+                r,
+                SdoResponse::Abort {
+                    index: 0x1801,
+                    sub: 2,
+                    code: sdo_abort::VALUE_RANGE
+                },
+                "transmission type {bad}"
+            );
         }
-        assert_eq!(tpdo2, 3);
+        let r = b.sdo(SdoRequest::Upload {
+            index: 0x1801,
+            sub: 1,
+        });
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                index: 0x1801,
+                sub: 1,
+                data: 0x282u32.to_le_bytes().to_vec()
+            }
+        );
+    }
+
+    #[test]
+    fn cyclic_synchronous_torque_applies_0x6071_within_the_limits() {
+        let mut b = Bench::new();
+        b.frame(NmtCommand::Start.frame(0));
+        b.cycle(0x06, 1000);
+        b.cycle(0x07, 1000);
+        let write = |b: &mut Bench, index: u16, data: Vec<u8>| {
+            b.sdo(SdoRequest::Download {
+                index,
+                sub: 0,
+                data,
+            })
+        };
+        let abort = |index, code| SdoResponse::Abort {
+            index,
+            sub: 0,
+            code,
+        };
+        assert_eq!(
+            write(&mut b, 0x6060, vec![MODE_CST as u8]),
+            SdoResponse::Download {
+                index: 0x6060,
+                sub: 0
+            }
+        );
+        assert_eq!(
+            b.sdo(SdoRequest::Upload {
+                index: 0x6061,
+                sub: 0
+            }),
+            SdoResponse::Upload {
+                index: 0x6061,
+                sub: 0,
+                data: vec![10]
+            }
+        );
+        // Over the peak torque (160 of 90 N·m rated: 1777 ‰): value range.
+        assert_eq!(
+            write(&mut b, 0x6071, 1800i16.to_le_bytes().to_vec()),
+            abort(0x6071, sdo_abort::VALUE_RANGE)
+        );
+        // Half the rated torque, 45 N·m, taken at the next SYNC.
+        write(&mut b, 0x6071, 500i16.to_le_bytes().to_vec());
+        b.sense.brake_engaged = false;
+        b.cycle(0x0F, 1000);
+        assert_eq!(b.drive.state(), Cia402State::OperationEnabled);
+        assert_eq!(
+            write(&mut b, 0x6060, vec![MODE_CSP as u8]),
+            abort(0x6060, ABORT_DEVICE_STATE),
+            "no change of mode while enabled"
+        );
+        b.cycle(0x0F, 1000);
+        let a = b.drive.step(b.now, 0.0005, b.sense, &mut Vec::new());
+        assert_eq!(a.torque, 0.0, "no torque while the brake opens");
+        b.advance(10_000);
+        let a = b.drive.step(b.now + 500, 0.0005, b.sense, &mut Vec::new());
+        assert!(!a.brake);
+        assert!((a.torque - 45.0).abs() < 1e-9, "torque {}", a.torque);
+        assert_ne!(b.drive.statusword().0 & Statusword::FOLLOWING_TARGET, 0);
+        // Leaving the software limits is a quick stop with EMCY 0x8612, and the torque target is forgotten.
+        b.sense.counts = b.drive.limits.1 + 10;
+        let mut out = Vec::new();
+        b.drive.step(b.now + 1000, 0.0005, b.sense, &mut out);
+        assert_eq!(b.drive.state(), Cia402State::QuickStopActive);
+        assert_eq!(emcy_codes(&out), vec![emcy_code::POSITION_LIMIT]);
+        assert_eq!(b.drive.trip(), Some(Trip::PositionLimit));
+        assert_eq!(
+            b.sdo(SdoRequest::Upload {
+                index: 0x6071,
+                sub: 0
+            }),
+            SdoResponse::Upload {
+                index: 0x6071,
+                sub: 0,
+                data: vec![0, 0]
+            }
+        );
+        assert_eq!(
+            write(&mut b, 0x6060, vec![3]),
+            abort(0x6060, sdo_abort::VALUE_RANGE)
+        );
     }
 
     #[test]
