@@ -161,6 +161,56 @@ pub(crate) struct ChainJoint {
     pub(crate) perm: Option<[(usize, f64); 3]>,
     /// When `pre_t` lies along z (a plain connection length), its length.
     pub(crate) along_z: Option<f64>,
+    /// `perm` as the order in which the new columns take the old ones,
+    /// and their signs: what the frame-as-columns steps below use.
+    pub(crate) order: Option<(Order, [f64; 3])>,
+}
+
+/// A frame's rotation held as its three columns, so that the fast chain
+/// steps keep them in registers (a `Matrix3` indexed by a column number
+/// known only at run time lives in memory, and every step waits on a
+/// store and a reload).
+pub(crate) type Cols = [Vector3<f64>; 3];
+
+/// Which old columns a signed permutation's new columns are, in order:
+/// `Zxy` means the new x, y, z columns are the old z, x, y. A `match` on
+/// it moves registers instead of indexing memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Order {
+    Xyz,
+    Xzy,
+    Yxz,
+    Yzx,
+    Zxy,
+    Zyx,
+}
+
+impl Order {
+    fn of(idx: [usize; 3]) -> Option<Order> {
+        Some(match idx {
+            [0, 1, 2] => Order::Xyz,
+            [0, 2, 1] => Order::Xzy,
+            [1, 0, 2] => Order::Yxz,
+            [1, 2, 0] => Order::Yzx,
+            [2, 0, 1] => Order::Zxy,
+            [2, 1, 0] => Order::Zyx,
+            _ => return None,
+        })
+    }
+
+    /// The old columns in the new order (signs not applied).
+    #[inline(always)]
+    pub(crate) fn pick(self, c: &Cols) -> Cols {
+        let [x, y, z] = *c;
+        match self {
+            Order::Xyz => [x, y, z],
+            Order::Xzy => [x, z, y],
+            Order::Yxz => [y, x, z],
+            Order::Yzx => [y, z, x],
+            Order::Zxy => [z, x, y],
+            Order::Zyx => [z, y, x],
+        }
+    }
 }
 
 impl ChainJoint {
@@ -184,13 +234,70 @@ impl ChainJoint {
             pre_r
         };
         let pre_t = pre_t.map(|x| if x.abs() < 1e-15 { 0.0 } else { x });
+        let order = Order::of(perm.map(|(i, _)| i))
+            .filter(|_| exact)
+            .map(|o| (o, perm.map(|(_, sign)| sign)));
         ChainJoint {
             pre_r,
             pre_t,
             prismatic,
             perm: exact.then_some(perm),
             along_z: (pre_t.x == 0.0 && pre_t.y == 0.0).then_some(pre_t.z),
+            order,
         }
+    }
+
+    /// `p ← p + r·pre_t` on a frame held as columns.
+    #[inline(always)]
+    pub(crate) fn offset_cols(&self, r: &Cols, p: &mut Vector3<f64>) {
+        match self.along_z {
+            Some(0.0) => {}
+            Some(h) => *p += r[2] * h,
+            None => *p += r[0] * self.pre_t.x + r[1] * self.pre_t.y + r[2] * self.pre_t.z,
+        }
+    }
+
+    /// `r·pre_r` on a frame held as columns: the new columns, and the
+    /// signs still to apply to them (all 1 for a general `pre_r`, whose
+    /// product is taken here).
+    #[inline(always)]
+    fn pre_cols(&self, r: &Cols) -> (Cols, [f64; 3]) {
+        match self.order {
+            Some((order, signs)) => (order.pick(r), signs),
+            None => {
+                let m = &self.pre_r;
+                let col = |j: usize| r[0] * m[(0, j)] + r[1] * m[(1, j)] + r[2] * m[(2, j)];
+                ([col(0), col(1), col(2)], [1.0; 3])
+            }
+        }
+    }
+
+    /// The whole joint on a frame held as columns: its fixed transform,
+    /// then its motion (`q` for a prismatic joint, `sin q` and `cos q`
+    /// for a turning one). The permutation's signs go into the turn's
+    /// coefficients, which do not wait on the frame, so a turning joint
+    /// costs the frame one multiply and one add.
+    #[inline(always)]
+    pub(crate) fn step_cols(&self, r: &mut Cols, p: &mut Vector3<f64>, q: f64, s: f64, c: f64) {
+        self.offset_cols(r, p);
+        let ([x, y, z], [sx, sy, sz]) = self.pre_cols(r);
+        if self.prismatic {
+            *r = [x * sx, y * sy, z * sz];
+            *p += r[2] * q;
+        } else {
+            // [x', y'] = [x, y]·Rz(q), with x, y the signed picks.
+            r[0] = x * (c * sx) + y * (s * sy);
+            r[1] = y * (c * sy) - x * (s * sx);
+            r[2] = z * sz;
+        }
+    }
+
+    /// The fixed transform alone (the tool): `p ← p + r·pre_t`, `r ← r·pre_r`.
+    #[inline(always)]
+    pub(crate) fn fixed_cols(&self, r: &mut Cols, p: &mut Vector3<f64>) {
+        self.offset_cols(r, p);
+        let ([x, y, z], [sx, sy, sz]) = self.pre_cols(r);
+        *r = [x * sx, y * sy, z * sz];
     }
 
     /// `p ← p + r·pre_t`.
@@ -262,6 +369,8 @@ pub struct Assembly {
     /// Flange frame in the last joint's frame.
     pub(crate) tool_r: Matrix3<f64>,
     pub(crate) tool_t: Vector3<f64>,
+    /// The same as a fixed step (`tool_r` snapped like a joint's `pre_r`).
+    pub(crate) tool: ChainJoint,
     /// One body per joint (the parts that move with it).
     pub(crate) bodies: Vec<Body>,
     payload: Payload,
@@ -565,6 +674,7 @@ impl Assembly {
             chain: Vec::new(),
             tool_r: Matrix3::identity(),
             tool_t: Vector3::zeros(),
+            tool: ChainJoint::new(Matrix3::identity(), Vector3::zeros(), false),
             bodies: Vec::new(),
             payload: Payload::at_flange(raw.payload_kg),
             planes: None,
@@ -648,8 +758,12 @@ impl Assembly {
         bodies.push(body);
         self.chain = chain;
         self.bodies = bodies;
-        self.tool_r = acc_r;
-        self.tool_t = acc_t;
+        // The flange's fixed transform, snapped to a signed permutation
+        // where it is one (cos 90° is 6e-17 in floating point, not 0), as
+        // the joints' are; every user of `tool_r` sees the snapped one.
+        self.tool = ChainJoint::new(acc_r, acc_t, false);
+        self.tool_r = self.tool.pre_r;
+        self.tool_t = self.tool.pre_t;
     }
 
     /// Refuses chains where two neighbouring joints turn about one line:
@@ -736,20 +850,14 @@ impl Assembly {
         for (slot, &qi) in sc.iter_mut().zip(q) {
             *slot = crate::trig::sin_cos(qi);
         }
-        let mut r = Matrix3::identity();
+        // The frame as three columns, kept in registers (see `Cols`).
+        let mut r: Cols = [Vector3::x(), Vector3::y(), Vector3::z()];
         let mut p = Vector3::zeros();
         for ((link, &qi), &(s, c)) in self.chain.iter().zip(q).zip(&sc) {
-            link.apply_offset(&r, &mut p);
-            link.apply_pre(&mut r);
-            if link.prismatic {
-                p += r.column(2) * qi;
-            } else {
-                turn_z_sc(&mut r, s, c);
-            }
+            link.step_cols(&mut r, &mut p, qi, s, c);
         }
-        p += r * self.tool_t;
-        r *= self.tool_r;
-        (r, p)
+        self.tool.fixed_cols(&mut r, &mut p);
+        (Matrix3::from_columns(&r), p)
     }
 
     /// Flange pose in the world frame (z up), metres and radians.
@@ -801,50 +909,52 @@ impl Assembly {
     }
 }
 
-/// The unit quaternion of a rotation matrix (Shepperd's method, as
-/// nalgebra's, with one square root and one division instead of three).
+/// The unit quaternion of a rotation matrix (Shepperd's method) without
+/// branches: the matrix gives `K = 4·q·qᵀ` directly (its diagonal from the
+/// trace and the diagonal, the rest from the off-diagonal sums and
+/// differences), and `q` is the row of the chosen diagonal entry `t = 4·qᵢ²`
+/// divided by `2·√t`. The row is chosen as the branching form chooses it
+/// (the real part while the trace is positive, else the largest axis
+/// part), so `qᵢ > 0` and the result is the same; a comparison turned into
+/// an index instead of a jump is not mispredicted on random poses. The
+/// square root and the division `0.5 / t` do not wait on each other.
 #[inline]
 pub(crate) fn quaternion_from_matrix(m: &Matrix3<f64>) -> UnitQuaternion<f64> {
     let (m00, m11, m22) = (m[(0, 0)], m[(1, 1)], m[(2, 2)]);
+    let (a, b, c) = (
+        m[(2, 1)] - m[(1, 2)],
+        m[(0, 2)] - m[(2, 0)],
+        m[(1, 0)] - m[(0, 1)],
+    );
+    let (d, e, f) = (
+        m[(0, 1)] + m[(1, 0)],
+        m[(0, 2)] + m[(2, 0)],
+        m[(1, 2)] + m[(2, 1)],
+    );
     let tr = m00 + m11 + m22;
-    let q = if tr > 0.0 {
-        let root = (tr + 1.0).sqrt();
-        let s = 0.5 / root;
-        Quaternion::new(
-            0.5 * root,
-            (m[(2, 1)] - m[(1, 2)]) * s,
-            (m[(0, 2)] - m[(2, 0)]) * s,
-            (m[(1, 0)] - m[(0, 1)]) * s,
-        )
-    } else if m00 > m11 && m00 > m22 {
-        let root = (1.0 + m00 - m11 - m22).sqrt();
-        let s = 0.5 / root;
-        Quaternion::new(
-            (m[(2, 1)] - m[(1, 2)]) * s,
-            0.5 * root,
-            (m[(0, 1)] + m[(1, 0)]) * s,
-            (m[(0, 2)] + m[(2, 0)]) * s,
-        )
-    } else if m11 > m22 {
-        let root = (1.0 + m11 - m00 - m22).sqrt();
-        let s = 0.5 / root;
-        Quaternion::new(
-            (m[(0, 2)] - m[(2, 0)]) * s,
-            (m[(0, 1)] + m[(1, 0)]) * s,
-            0.5 * root,
-            (m[(1, 2)] + m[(2, 1)]) * s,
-        )
-    } else {
-        let root = (1.0 + m22 - m00 - m11).sqrt();
-        let s = 0.5 / root;
-        Quaternion::new(
-            (m[(1, 0)] - m[(0, 1)]) * s,
-            (m[(0, 2)] + m[(2, 0)]) * s,
-            (m[(1, 2)] + m[(2, 1)]) * s,
-            0.5 * root,
-        )
-    };
-    UnitQuaternion::new_unchecked(q)
+    // Rows of K in (w, x, y, z) order.
+    let k = [
+        [1.0 + tr, a, b, c],
+        [a, 1.0 + m00 - m11 - m22, d, e],
+        [b, d, 1.0 - m00 + m11 - m22, f],
+        [c, e, f, 1.0 - m00 - m11 + m22],
+    ];
+    // 1 if m00 is the largest diagonal entry, else 2 if m11 beats m22, else 3.
+    let x_wins = usize::from(m00 > m11 && m00 > m22);
+    let y_wins = usize::from(m11 > m22);
+    let axis = 3 - y_wins - x_wins * (2 - y_wins);
+    let i = usize::from(tr <= 0.0) * axis;
+    let row = k[i];
+    let t = row[i];
+    // t ≥ 1 whichever row is chosen (the diagonal of K sums to 4 and the
+    // chosen entry is more than 1 or the largest).
+    let scale = t.sqrt() * (0.5 / t);
+    UnitQuaternion::new_unchecked(Quaternion::new(
+        row[0] * scale,
+        row[1] * scale,
+        row[2] * scale,
+        row[3] * scale,
+    ))
 }
 
 /// `r ← r·Rz(q)`, touching only the two columns that change.

@@ -35,11 +35,17 @@ pub(crate) fn sin_cos(x: f64) -> (f64, f64) {
     if x.is_nan() || x.abs() >= 1e6 {
         return x.sin_cos();
     }
-    // Round to the nearest quadrant without `f64::round`, which is a libm
-    // call on baseline x86-64.
+    // Round to the nearest quadrant without `f64::round` (a libm call on
+    // baseline x86-64) and without a float-to-integer cast (saturating in
+    // Rust, so several instructions): adding 1.5·2⁵² leaves no fraction
+    // bits, so the sum is rounded to an integer whose low bits are the
+    // quadrant (1.5·2⁵² is a multiple of 4), and subtracting it again
+    // gives k exactly. |y| < 10⁶ here, far inside the trick's range.
+    const ROUND: f64 = 6_755_399_441_055_744.0;
     let y = x * FRAC_2_PI;
-    let ki = (y + if y >= 0.0 { 0.5 } else { -0.5 }) as i64;
-    let k = ki as f64;
+    let shifted = y + ROUND;
+    let k = shifted - ROUND;
+    let quadrant = shifted.to_bits();
     let r = (x - k * PIO2_HI) - k * PIO2_LO;
     // Estrin's scheme: shallow dependency chains instead of Horner's.
     let z = r * r;
@@ -49,12 +55,17 @@ pub(crate) fn sin_cos(x: f64) -> (f64, f64) {
     let pc = (C1 + z * C2) + z2 * (C3 + z * C4) + z4 * (C5 + z * C6);
     let s = r + r * z * ps;
     let c = 1.0 - 0.5 * z + z2 * pc;
-    match ki & 3 {
-        0 => (s, c),
-        1 => (c, -s),
-        2 => (-s, -c),
-        _ => (-c, s),
-    }
+    // The quadrant without a jump (random angles would mispredict it):
+    // odd quadrants swap sine and cosine, quadrants 2 and 3 negate the
+    // sine, 1 and 2 the cosine; done on the bits.
+    let swap = 0u64.wrapping_sub(quadrant & 1);
+    let (sb, cb) = (s.to_bits(), c.to_bits());
+    let sin = (sb & !swap) | (cb & swap);
+    let cos = (cb & !swap) | (sb & swap);
+    (
+        f64::from_bits(sin ^ ((quadrant & 2) << 62)),
+        f64::from_bits(cos ^ (((quadrant + 1) & 2) << 62)),
+    )
 }
 
 const ATAN_HI: [f64; 4] = [
