@@ -300,16 +300,6 @@ impl ChainJoint {
         *r = [x * sx, y * sy, z * sz];
     }
 
-    /// `p ← p + r·pre_t`.
-    #[inline(always)]
-    pub(crate) fn apply_offset(&self, r: &Matrix3<f64>, p: &mut Vector3<f64>) {
-        match self.along_z {
-            Some(0.0) => {}
-            Some(h) => *p += r.column(2) * h,
-            None => *p += r * self.pre_t,
-        }
-    }
-
     /// `r ← r·pre_r`.
     #[inline(always)]
     pub(crate) fn apply_pre(&self, r: &mut Matrix3<f64>) {

@@ -5,7 +5,7 @@ use std::f64::consts::{PI, TAU};
 use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, SMatrix, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::assembly::{Assembly, MAX_JOINTS};
+use crate::assembly::{Assembly, Cols, MAX_JOINTS};
 use crate::jacobian::StackJacobian;
 use crate::planes::Candidates;
 
@@ -180,23 +180,31 @@ fn pose_error(
     (pe, angle)
 }
 
-/// Brings an angle into the joint's range, the copy nearest the seed.
-fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> f64 {
-    // Nearest whole turn without `f64::round` (a libm call on baseline x86-64).
-    let turns = (q - seed) * (1.0 / TAU);
-    let base = q - TAU * ((turns + if turns >= 0.0 { 0.5 } else { -0.5 }) as i64) as f64;
+/// Brings an angle into the joint's range, the copy nearest the seed, and
+/// says whether it is inside the range (so the limits need no second look).
+#[inline]
+fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> (f64, bool) {
     let inside = |c: f64| c >= lo - 1e-12 && c <= hi + 1e-12;
+    let turns = (q - seed) * (1.0 / TAU);
+    if turns.is_nan() || turns.abs() >= 1e12 {
+        // Not finite (or absurd): nothing to fold.
+        return (q, inside(q));
+    }
+    // Nearest whole turn without `f64::round` (a libm call on baseline
+    // x86-64) or a saturating cast: adding 1.5·2⁵² rounds to an integer.
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    let base = q - TAU * ((turns + ROUND) - ROUND);
     // `base` is the copy nearest the seed; if it is outside, the nearest
     // inside is one turn either way (or none: then keep it in (−π, π]).
     if inside(base) {
-        return base;
+        return (base, true);
     }
     let (down, up) = (base - TAU, base + TAU);
     match (inside(down), inside(up)) {
-        (true, true) if (up - seed).abs() < (seed - down).abs() => up,
-        (true, _) => down,
-        (_, true) => up,
-        _ => (q + PI).rem_euclid(TAU) - PI,
+        (true, true) if (up - seed).abs() < (seed - down).abs() => (up, true),
+        (true, _) => (down, true),
+        (_, true) => (up, true),
+        _ => ((q + PI).rem_euclid(TAU) - PI, false),
     }
 }
 
@@ -354,7 +362,7 @@ impl AnalyticSolutions {
 
 /// Sorts by `key`, stable, in place and without allocating (insertion
 /// sort: at most 8 items).
-fn sort_small(items: &mut [AnalyticSolution], key: impl Fn(&AnalyticSolution) -> f64) {
+fn sort_small<T>(items: &mut [T], key: impl Fn(&T) -> f64) {
     for i in 1..items.len() {
         let mut j = i;
         while j > 0 && key(&items[j - 1]).total_cmp(&key(&items[j])).is_gt() {
@@ -372,6 +380,7 @@ fn sort_small(items: &mut [AnalyticSolution], key: impl Fn(&AnalyticSolution) ->
 /// `‖tp − p‖ = ‖Aᵀ·(tp − a) − w‖` and `tr·Rᵀ` is `Aᵀ·tr·Rwᵀ` turned by `A`
 /// (the same rotation angle). The target is moved into `A` once per arm
 /// configuration instead of every candidate's flange into the world.
+/// Frames are held as columns ([`Cols`]), as the FK holds them.
 struct FkCheck<'a> {
     /// The arm.
     asm: &'a Assembly,
@@ -384,13 +393,24 @@ struct FkCheck<'a> {
     /// The shared joints' values the frames below are for.
     prev: [f64; MAX_JOINTS],
     /// The frame after each shared joint for `prev`.
-    frames: [(Matrix3<f64>, Vector3<f64>); MAX_JOINTS],
+    frames: [(Cols, Vector3<f64>); MAX_JOINTS],
     /// How many entries of `prev` and `frames` are valid.
     valid: usize,
-    /// `Aᵀ·tr·tool_rᵀ` for the shared joints `prev`.
-    m: Matrix3<f64>,
+    /// `Aᵀ·tr·tool_rᵀ` for the shared joints `prev`, as columns.
+    m: Cols,
     /// `Aᵀ·(tp − a)` for the shared joints `prev`.
     tl: Vector3<f64>,
+}
+
+/// The identity as columns.
+const IDENTITY: Cols = [
+    Vector3::new(1.0, 0.0, 0.0),
+    Vector3::new(0.0, 1.0, 0.0),
+    Vector3::new(0.0, 0.0, 1.0),
+];
+
+fn columns(m: &Matrix3<f64>) -> Cols {
+    [m.column(0).into(), m.column(1).into(), m.column(2).into()]
 }
 
 impl<'a> FkCheck<'a> {
@@ -402,10 +422,10 @@ impl<'a> FkCheck<'a> {
             trt,
             tp: *tp,
             prev: [0.0; MAX_JOINTS],
-            frames: [(Matrix3::identity(), Vector3::zeros()); MAX_JOINTS],
+            frames: [(IDENTITY, Vector3::zeros()); MAX_JOINTS],
             valid: 0,
             // With no shared joints, A is the identity.
-            m: trt,
+            m: columns(&trt),
             tl: *tp,
         }
     }
@@ -421,12 +441,13 @@ impl<'a> FkCheck<'a> {
         }
         if start < k || self.valid < k {
             let (mut r, mut p) = if start == 0 {
-                (Matrix3::identity(), Vector3::zeros())
+                (IDENTITY, Vector3::zeros())
             } else {
                 self.frames[start - 1]
             };
             for i in start..k {
-                step(&chain[i], &mut r, &mut p, q[i]);
+                let (s, c) = crate::trig::sin_cos(q[i]);
+                chain[i].step_cols(&mut r, &mut p, q[i], s, c);
                 self.frames[i] = (r, p);
                 self.prev[i] = q[i];
             }
@@ -434,54 +455,62 @@ impl<'a> FkCheck<'a> {
             // A also takes the next joint's fixed transform, so the rest
             // of the chain starts with a bare turn.
             if let Some(next) = chain.get(k) {
-                next.apply_offset(&r, &mut p);
-                next.apply_pre(&mut r);
+                next.fixed_cols(&mut r, &mut p);
             }
-            self.m = r.transpose() * self.trt;
-            self.tl = r.transpose() * (self.tp - p);
+            let a = Matrix3::from_columns(&r);
+            self.m = columns(&(a.transpose() * self.trt));
+            self.tl = a.transpose() * (self.tp - p);
         }
-        let (mut r, mut p) = (Matrix3::identity(), Vector3::zeros());
+        let (mut r, mut p) = (IDENTITY, Vector3::zeros());
         if let Some(next) = chain.get(k) {
             // The next joint's motion from the identity.
             if next.prismatic {
                 p.z = q[k];
             } else {
                 let (s, c) = crate::trig::sin_cos(q[k]);
-                r = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
+                r[0] = Vector3::new(c, s, 0.0);
+                r[1] = Vector3::new(-s, c, 0.0);
             }
         }
         for i in k + 1..q.len() {
-            step(&chain[i], &mut r, &mut p, q[i]);
+            let (s, c) = crate::trig::sin_cos(q[i]);
+            chain[i].step_cols(&mut r, &mut p, q[i], s, c);
         }
-        p += r * self.asm.tool_t;
-        pose_error(&r, &p, &self.m, &self.tl)
+        // The tool's offset; its rotation is in `m` already.
+        self.asm.tool.offset_cols(&r, &mut p);
+        (
+            (self.tl - p).norm(),
+            angle_between(&r, &self.m, || {
+                pose_error(
+                    &Matrix3::from_columns(&r),
+                    &p,
+                    &Matrix3::from_columns(&self.m),
+                    &self.tl,
+                )
+                .1
+            }),
+        )
     }
 }
 
-/// One joint of the chain: its fixed transform, then its motion. The
-/// same operations as the FK's, with a signed permutation and the turn
-/// fused: whole columns are moved instead of single entries.
+/// The angle of the rotation between `a` and `b`, from their Frobenius
+/// distance: `‖a − b‖²_F = 6 − 2·tr(aᵀ·b) = 4·(1 − cos θ) = 8·sin²(θ/2)`.
+/// The differences are taken entry by entry, so a small angle keeps all
+/// its digits, and `θ = 2·asin x = 2·x` to double precision for
+/// `x = sin(θ/2) < 10⁻⁸` (the next term is x³/3). That is every verified
+/// solution; 9 multiplies and one square root instead of a 3 × 3 product,
+/// two square roots and a division. Larger angles (rejected or reduced-task
+/// candidates) take `exact`, the atan2 form, which keeps its digits near π.
 #[inline(always)]
-fn step(link: &crate::assembly::ChainJoint, r: &mut Matrix3<f64>, p: &mut Vector3<f64>, q: f64) {
-    link.apply_offset(r, p);
-    if link.prismatic {
-        link.apply_pre(r);
-        *p += r.column(2) * q;
-        return;
+fn angle_between(a: &Cols, b: &Cols, exact: impl FnOnce() -> f64) -> f64 {
+    let d2 =
+        (a[0] - b[0]).norm_squared() + (a[1] - b[1]).norm_squared() + (a[2] - b[2]).norm_squared();
+    let x = (d2 * 0.125).sqrt();
+    if x < 1e-8 {
+        2.0 * x
+    } else {
+        exact()
     }
-    let (s, c) = crate::trig::sin_cos(q);
-    let [x, y, z] = match link.perm {
-        Some([(i0, s0), (i1, s1), (i2, s2)]) => {
-            [r.column(i0) * s0, r.column(i1) * s1, r.column(i2) * s2]
-        }
-        None => {
-            let m = *r * link.pre_r;
-            [m.column(0).into(), m.column(1).into(), m.column(2).into()]
-        }
-    };
-    r.set_column(0, &(x * c + y * s));
-    r.set_column(1, &(y * c - x * s));
-    r.set_column(2, &z);
 }
 
 /// SplitMix64: a tiny deterministic generator for restarts.
@@ -567,23 +596,30 @@ impl Assembly {
         // FK can share the frames of the arm joints.
         let mut fk = FkCheck::new(self, planes.arm_joints(), &tr, &tp);
         let mut count = 0;
+        // The accepted solutions in the order found; sorted into `out` below.
+        let mut found = [AnalyticSolution::EMPTY; 8];
         // Candidates share their arm angles: an angle equal to the last
         // candidate's folds the same.
-        let (mut last_c, mut last_q) = ([f64::NAN; MAX_JOINTS], [0.0; MAX_JOINTS]);
+        let (mut last_c, mut last_q) = ([f64::NAN; MAX_JOINTS], [(0.0, false); MAX_JOINTS]);
         for c in candidates.as_slice() {
             let mut q = [0.0; MAX_JOINTS];
+            let mut folded = [(0.0, false); MAX_JOINTS];
             let mut finite = true;
+            let mut within_limits = true;
             for i in 0..n {
                 let j = &self.joints()[i];
-                q[i] = if c[i].to_bits() == last_c[i].to_bits() {
+                folded[i] = if c[i].to_bits() == last_c[i].to_bits() {
                     last_q[i]
                 } else {
-                    // `+ 0.0` turns −0 into 0 for the printed tables.
-                    fold(c[i], seed[i], j.lower, j.upper) + 0.0
+                    fold(c[i], seed[i], j.lower, j.upper)
                 };
+                // `+ 0.0` turns −0 into 0 for the printed tables.
+                q[i] = folded[i].0 + 0.0;
                 finite &= q[i].is_finite();
+                // The fold already knows whether the copy is inside.
+                within_limits &= folded[i].1;
             }
-            (last_c, last_q) = (*c, q);
+            (last_c, last_q) = (*c, folded);
             if !finite {
                 continue;
             }
@@ -596,7 +632,7 @@ impl Assembly {
             {
                 continue;
             }
-            if out.items[..count].iter().any(|s| {
+            if found[..count].iter().any(|s| {
                 s.q[..n]
                     .iter()
                     .zip(&q[..n])
@@ -604,7 +640,6 @@ impl Assembly {
             }) {
                 continue;
             }
-            let within_limits = self.within_limits(&q[..n], 1e-12);
             if !within_limits && !opts.keep_outside_limits {
                 continue;
             }
@@ -613,7 +648,7 @@ impl Assembly {
                 .zip(seed)
                 .map(|(a, b)| (a - b) * (a - b))
                 .sum();
-            out.items[count] = AnalyticSolution {
+            found[count] = AnalyticSolution {
                 q,
                 dof: n,
                 within_limits,
@@ -623,8 +658,17 @@ impl Assembly {
             };
             count += 1;
         }
+        // Nearest the seed first: sort the indices (stable), then copy
+        // each solution once, instead of swapping whole solutions.
+        let mut order = [0usize; 8];
+        for (i, slot) in order.iter_mut().enumerate() {
+            *slot = i;
+        }
+        sort_small(&mut order[..count], |&i| found[i].dist);
+        for (slot, &i) in out.items.iter_mut().zip(&order[..count]) {
+            *slot = found[i];
+        }
         let items = &mut out.items[..count];
-        sort_small(items, |s| s.dist);
         out.len = count;
         out.full = count;
         if task != Task::FullPose {
@@ -705,7 +749,7 @@ impl Assembly {
                     let j = &self.joints()[i];
                     let v = q[i] + dq[i];
                     trial[i] = if j.kind.is_revolute() && j.upper - j.lower >= TAU - 1e-9 {
-                        fold(v, v, j.lower, j.upper)
+                        fold(v, v, j.lower, j.upper).0
                     } else {
                         v.clamp(j.lower, j.upper)
                     };
