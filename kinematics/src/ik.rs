@@ -430,9 +430,12 @@ impl<'a> FkCheck<'a> {
         }
     }
 
-    /// Position and orientation error of the flange at `q` against the target.
+    /// Position and orientation error of the flange at `q` against the
+    /// target. `sc` holds `(sin, cos)` of `q` for the joints from `split`
+    /// on (computed by the caller for every candidate first, see
+    /// [`Assembly::ik_analytic_into`]).
     #[inline]
-    fn check(&mut self, q: &[f64]) -> (f64, f64) {
+    fn check(&mut self, q: &[f64], sc: &[(f64, f64); MAX_JOINTS]) -> (f64, f64) {
         let chain = &self.asm.chain;
         let k = self.split;
         let mut start = 0;
@@ -467,13 +470,13 @@ impl<'a> FkCheck<'a> {
             if next.prismatic {
                 p.z = q[k];
             } else {
-                let (s, c) = crate::trig::sin_cos(q[k]);
+                let (s, c) = sc[k];
                 r[0] = Vector3::new(c, s, 0.0);
                 r[1] = Vector3::new(-s, c, 0.0);
             }
         }
         for i in k + 1..q.len() {
-            let (s, c) = crate::trig::sin_cos(q[i]);
+            let (s, c) = sc[i];
             chain[i].step_cols(&mut r, &mut p, q[i], s, c);
         }
         // The tool's offset; its rotation is in `m` already.
@@ -595,35 +598,58 @@ impl Assembly {
         // Candidates come grouped by arm configuration, so checking them by
         // FK can share the frames of the arm joints.
         let mut fk = FkCheck::new(self, planes.arm_joints(), &tr, &tp);
+        // Three passes over the candidates: fold them all, check them all
+        // by FK, then decide. One candidate's fold and check are a long
+        // chain of dependent steps (about 130 cycles); done one candidate
+        // at a time, with decisions between them, the processor could not
+        // start the next before the last was nearly done. In passes, the
+        // candidates' chains are independent and overlap.
+        let cands = candidates.as_slice();
+        let mut qs = [[0.0; MAX_JOINTS]; 8];
+        // Bit i: joint i inside its limits (the fold knows).
+        let mut inside = [0u32; 8];
+        let mut finite = [false; 8];
+        for (k, c) in cands.iter().enumerate() {
+            for i in 0..n {
+                // Candidates share their arm angles: an angle equal to the
+                // last candidate's folds the same.
+                if k > 0 && c[i].to_bits() == cands[k - 1][i].to_bits() {
+                    qs[k][i] = qs[k - 1][i];
+                    inside[k] |= inside[k - 1] & (1 << i);
+                } else {
+                    let j = &self.joints()[i];
+                    let (v, ins) = fold(c[i], seed[i], j.lower, j.upper);
+                    // `+ 0.0` turns −0 into 0 for the printed tables.
+                    qs[k][i] = v + 0.0;
+                    inside[k] |= u32::from(ins) << i;
+                }
+            }
+            finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
+        }
+        // The sines and cosines the checks need beyond the shared joints.
+        let split = planes.arm_joints().min(n);
+        let mut sc = [[(0.0, 1.0); MAX_JOINTS]; 8];
+        for (q, sc) in qs[..cands.len()].iter().zip(&mut sc) {
+            for i in split..n {
+                sc[i] = crate::trig::sin_cos(q[i]);
+            }
+        }
+        let mut errors = [(f64::INFINITY, f64::INFINITY); 8];
+        for k in 0..cands.len() {
+            if finite[k] {
+                errors[k] = fk.check(&qs[k][..n], &sc[k]);
+            }
+        }
         let mut count = 0;
         // The accepted solutions in the order found; sorted into `out` below.
         let mut found = [AnalyticSolution::EMPTY; 8];
-        // Candidates share their arm angles: an angle equal to the last
-        // candidate's folds the same.
-        let (mut last_c, mut last_q) = ([f64::NAN; MAX_JOINTS], [(0.0, false); MAX_JOINTS]);
-        for c in candidates.as_slice() {
-            let mut q = [0.0; MAX_JOINTS];
-            let mut folded = [(0.0, false); MAX_JOINTS];
-            let mut finite = true;
-            let mut within_limits = true;
-            for i in 0..n {
-                let j = &self.joints()[i];
-                folded[i] = if c[i].to_bits() == last_c[i].to_bits() {
-                    last_q[i]
-                } else {
-                    fold(c[i], seed[i], j.lower, j.upper)
-                };
-                // `+ 0.0` turns −0 into 0 for the printed tables.
-                q[i] = folded[i].0 + 0.0;
-                finite &= q[i].is_finite();
-                // The fold already knows whether the copy is inside.
-                within_limits &= folded[i].1;
-            }
-            (last_c, last_q) = (*c, folded);
-            if !finite {
+        for k in 0..cands.len() {
+            if !finite[k] {
                 continue;
             }
-            let (pe, re) = fk.check(&q[..n]);
+            let q = qs[k];
+            let (pe, re) = errors[k];
+            let within_limits = inside[k] == (1u32 << n) - 1;
             out.closest = out.closest.min(pe);
             // Verified by FK: the position always, the orientation where
             // the task asks for all of it.
@@ -658,15 +684,17 @@ impl Assembly {
             };
             count += 1;
         }
-        // Nearest the seed first: sort the indices (stable), then copy
-        // each solution once, instead of swapping whole solutions.
-        let mut order = [0usize; 8];
-        for (i, slot) in order.iter_mut().enumerate() {
-            *slot = i;
-        }
-        sort_small(&mut order[..count], |&i| found[i].dist);
-        for (slot, &i) in out.items.iter_mut().zip(&order[..count]) {
-            *slot = found[i];
+        // Nearest the seed first, stable: each solution's place is the
+        // number of solutions before it in that order (nearer, or as near
+        // and found earlier), counted without jumps (a sort's comparisons
+        // of random distances are jumps the processor mispredicts), and
+        // each solution is copied once, to its place.
+        for (i, s) in found[..count].iter().enumerate() {
+            let mut place = 0;
+            for (j, t) in found[..count].iter().enumerate() {
+                place += usize::from(t.dist < s.dist || (t.dist == s.dist && j < i));
+            }
+            out.items[place] = *s;
         }
         let items = &mut out.items[..count];
         out.len = count;

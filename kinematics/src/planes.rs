@@ -99,14 +99,14 @@ struct Wrist {
     k2: Vector3<f64>,
     /// `k1·k2`.
     mu: f64,
-    /// `1 − mu²`.
-    s2: f64,
+    /// `1/(1 − mu²)`, so that the wrist multiplies instead of dividing.
+    inv_s2: f64,
     /// `k2·h6`.
     a2: f64,
     /// `k1 × k2`.
     n: Vector3<f64>,
-    /// `‖n‖²`.
-    n2: f64,
+    /// `1/‖n‖²`.
+    inv_n2: f64,
 }
 
 /// R·(S S S)·[R]: position, tool pitch and, with the roll joint, roll.
@@ -265,10 +265,10 @@ impl SphericalWrist {
                 k1,
                 k2,
                 mu,
-                s2: 1.0 - mu * mu,
+                inv_s2: 1.0 / (1.0 - mu * mu),
                 a2: k2.dot(&h[5]),
                 n,
-                n2: n.norm_squared(),
+                inv_n2: 1.0 / n.norm_squared(),
             },
             flip: square(&h[3], &h[4]) && square(&h[4], &h[5]) && parallel(&h[3], &h[5]),
         })
@@ -341,10 +341,10 @@ impl SphericalWrist {
         let wr = &self.wrist;
         // Subproblem 2: rot(k1, θ4)·target = rot(k2, θ5)·h6.
         let a1 = wr.k1.dot(target);
-        let alpha = (a1 - wr.mu * wr.a2) / wr.s2;
-        let beta = (wr.a2 - wr.mu * a1) / wr.s2;
+        let alpha = (a1 - wr.mu * wr.a2) * wr.inv_s2;
+        let beta = (wr.a2 - wr.mu * a1) * wr.inv_s2;
         let g2 = (target.norm_squared() - alpha * alpha - beta * beta - 2.0 * alpha * beta * wr.mu)
-            / wr.n2;
+            * wr.inv_n2;
         let base = wr.k1 * alpha + wr.k2 * beta;
         let solve =
             |c: Vector3<f64>| Some((sp1_sc(&wr.k1, target, &c)?, sp1_sc(&wr.k2, &h[5], &c)?));
