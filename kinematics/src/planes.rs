@@ -299,6 +299,20 @@ impl SphericalWrist {
             let (s, c) = crate::trig::sin_cos(-seed[0]);
             ([(-seed[0], s, c); 2], 1)
         });
+        // The arm configurations (shoulder × elbow, at most 4), then each
+        // one's wrist, in separate passes: one configuration is a long
+        // chain of dependent steps, and passes let the processor overlap
+        // the configurations' chains instead of running them one by one.
+        // Each shoulder: the wrist centre and the two wrist directions
+        // after the base turn, and the elbow angles.
+        let mut elbows = [(
+            -0.0,
+            Vector3::zeros(),
+            Vector3::zeros(),
+            Vector3::zeros(),
+            (0.0, 0.0, 1.0),
+        ); 4];
+        let mut count = 0;
         for &(t0, s0, c0) in &t0s[..k0] {
             let v = rot_sc(&h[0], s0, c0, &p16) - self.p12;
             let (t1, u1) = (rot_sc(&h[0], s0, c0, &t6), rot_sc(&h[0], s0, c0, &u6));
@@ -307,36 +321,42 @@ impl SphericalWrist {
             else {
                 continue;
             };
-            for &(q2, s2, c2) in &q2s[..k2] {
-                let reach = self.p23 + rot_sc(&h[2], s2, c2, &self.p34);
-                let (q1, s1, c1) = sp1_sc(&h[1], &reach, &v).unwrap_or_else(|| {
-                    let (s, c) = crate::trig::sin_cos(seed[1]);
-                    (seed[1], s, c)
-                });
-                // Joints 2 and 3 are parallel: one turn of their sum, whose
-                // sine and cosine follow from theirs.
-                let s2 = self.s12 * s2;
-                let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
-                let target = rot_sc(&h[1], -ss, cs, &t1);
-                let w0 = rot_sc(&h[1], -ss, cs, &u1);
-                self.wrist(&target, &w0, [-t0, q1, q2], seed, out);
+            for &q2 in &q2s[..k2] {
+                elbows[count] = (t0, v, t1, u1, q2);
+                count += 1;
             }
+        }
+        let mut arms = [(Vector3::zeros(), Vector3::zeros(), [0.0; 3]); 4];
+        for (&(t0, v, t1, u1, (q2, s2, c2)), arm) in elbows[..count].iter().zip(&mut arms) {
+            let reach = self.p23 + rot_sc(&h[2], s2, c2, &self.p34);
+            let (q1, s1, c1) = sp1_sc(&h[1], &reach, &v).unwrap_or_else(|| {
+                let (s, c) = crate::trig::sin_cos(seed[1]);
+                (seed[1], s, c)
+            });
+            // Joints 2 and 3 are parallel: one turn of their sum, whose
+            // sine and cosine follow from theirs.
+            let s2 = self.s12 * s2;
+            let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
+            let target = rot_sc(&h[1], -ss, cs, &t1);
+            let w0 = rot_sc(&h[1], -ss, cs, &u1);
+            *arm = (target, w0, [-t0, q1, q2]);
+        }
+        let mut pairs = [([((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2], 0, false); 4];
+        for (arm, pair) in arms[..count].iter().zip(&mut pairs) {
+            *pair = self.wrist_pairs(&arm.0, seed);
+        }
+        for (arm, pair) in arms[..count].iter().zip(&pairs) {
+            self.wrist_roll(pair, &arm.1, arm.2, seed, out);
         }
     }
 
-    /// The wrist's candidates for one arm configuration `arm` whose
-    /// remaining rotation R36 takes the flange axis to `target` and `u` to
-    /// `w0`: attitude matching in plane 2 (subproblem 2), then the flange
-    /// roll (subproblem 1).
+    /// The wrist's forearm and wrist angles for one arm configuration
+    /// whose remaining rotation R36 takes the flange axis to `target`:
+    /// attitude matching in plane 2 (subproblem 2). Returns the pairs
+    /// (θ4, θ5), how many, and whether the second candidate is the free
+    /// flip of the first.
     #[inline]
-    fn wrist(
-        &self,
-        target: &Vector3<f64>,
-        w0: &Vector3<f64>,
-        arm: [f64; 3],
-        seed: &[f64],
-        out: &mut Candidates,
-    ) {
+    fn wrist_pairs(&self, target: &Vector3<f64>, seed: &[f64]) -> WristPairs {
         let h = &self.h;
         let wr = &self.wrist;
         // Subproblem 2: rot(k1, θ4)·target = rot(k2, θ5)·h6.
@@ -374,6 +394,22 @@ impl SphericalWrist {
             });
             ([((seed[3], s3, c3), q4); 2], 1)
         });
+        (pairs, count, flip)
+    }
+
+    /// The candidates of one arm configuration `arm` from its wrist pairs:
+    /// the flange roll (subproblem 1) that takes `u` to `w0` after the
+    /// arm and the pair's turns.
+    #[inline]
+    fn wrist_roll(
+        &self,
+        &(pairs, count, flip): &WristPairs,
+        w0: &Vector3<f64>,
+        arm: [f64; 3],
+        seed: &[f64],
+        out: &mut Candidates,
+    ) {
+        let h = &self.h;
         for &((q3, s3, c3), (q4, s4, c4)) in &pairs[..count] {
             let w = rot_sc(&h[4], -s4, c4, &rot_sc(&h[3], -s3, c3, w0));
             let q5 = sp1(&h[5], &self.u, &w).unwrap_or(seed[5]);
@@ -386,6 +422,10 @@ impl SphericalWrist {
         }
     }
 }
+
+/// What [`SphericalWrist::wrist_pairs`] finds: up to two (θ4, θ5) pairs,
+/// how many, and whether the flip doubles them.
+type WristPairs = ([(Angle, Angle); 2], usize, bool);
 
 impl Planar {
     fn find(axes: &[Axis], (r_home, p_home): (Matrix3<f64>, Vector3<f64>)) -> Option<Planar> {
