@@ -92,3 +92,77 @@ fn reference_arms_stand_where_the_table_says() {
     assert!((reach("ref-4dof", &[0.0; 4]) - Vector3::new(0.42, 0.0, 0.53)).norm() < 1e-12);
     assert!((reach("ref-5dof", &[0.0; 5]) - Vector3::new(0.42, 0.0, 0.53)).norm() < 1e-12);
 }
+
+/// An arm the builtin ones do not cover: prismatic joints, connectors at
+/// angles that are not multiples of 90° (so the compiled chain takes its
+/// general rotation path, not a signed permutation) and a skewed flange.
+const ODD_ARM: &str = r#"
+name = "odd"
+[[module]]
+joint = "rotary"
+name = "a"
+size = "J110"
+lower = -180
+upper = 180
+h_mm = 40
+[[module]]
+link = "tube"
+theta_deg = 30
+beta_deg = 20
+h_mm = 100
+l_mm = 15
+[[module]]
+joint = "prismatic"
+name = "b"
+size = "J90"
+lower = 0
+upper = 300
+h_mm = 50
+[[module]]
+joint = "swing"
+name = "c"
+size = "J90"
+reversed = true
+l_mm = 200
+lower = -170
+upper = 170
+[[module]]
+link = "perpendicular"
+theta_deg = -90
+beta_deg = 90
+[[module]]
+joint = "prismatic"
+name = "d"
+size = "J70"
+lower = -50
+upper = 50
+[[module]]
+joint = "rotary"
+name = "e"
+size = "J70"
+lower = -180
+upper = 180
+h_mm = 80
+[[module]]
+link = "flange"
+theta_deg = 17
+beta_deg = -35
+h_mm = 12
+"#;
+
+proptest! {
+    #[test]
+    fn compiled_fk_equals_the_unified_product_with_prismatic_and_skewed_modules(
+        q in prop::array::uniform5(-1.0f64..1.0)
+    ) {
+        let arm = Assembly::from_toml_str(ODD_ARM, "odd.toml", &kinematics::Catalog::builtin()).unwrap();
+        // Prismatic strokes in metres inside their limits, angles in rad.
+        let q = [q[0] * 3.0, 0.15 + q[1] * 0.15, q[2] * 2.9, q[3] * 0.05, q[4] * 3.0];
+        let x = arm.fk(&q).to_homogeneous();
+        let u = arm.fk_unified(&q);
+        prop_assert!((x - u).norm() < 1e-9, "{x} {u}");
+        let (r, p) = arm.fk_parts(&q);
+        prop_assert!((r - u.fixed_view::<3, 3>(0, 0)).norm() < 1e-9);
+        prop_assert!((p - u.fixed_view::<3, 1>(0, 3)).norm() < 1e-9);
+    }
+}
