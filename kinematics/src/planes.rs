@@ -99,14 +99,14 @@ struct Wrist {
     k2: Vector3<f64>,
     /// `k1·k2`.
     mu: f64,
-    /// `1 − mu²`.
-    s2: f64,
+    /// `1/(1 − mu²)`, so that the wrist multiplies instead of dividing.
+    inv_s2: f64,
     /// `k2·h6`.
     a2: f64,
     /// `k1 × k2`.
     n: Vector3<f64>,
-    /// `‖n‖²`.
-    n2: f64,
+    /// `1/‖n‖²`.
+    inv_n2: f64,
 }
 
 /// R·(S S S)·[R]: position, tool pitch and, with the roll joint, roll.
@@ -265,10 +265,10 @@ impl SphericalWrist {
                 k1,
                 k2,
                 mu,
-                s2: 1.0 - mu * mu,
+                inv_s2: 1.0 / (1.0 - mu * mu),
                 a2: k2.dot(&h[5]),
                 n,
-                n2: n.norm_squared(),
+                inv_n2: 1.0 / n.norm_squared(),
             },
             flip: square(&h[3], &h[4]) && square(&h[4], &h[5]) && parallel(&h[3], &h[5]),
         })
@@ -299,6 +299,20 @@ impl SphericalWrist {
             let (s, c) = crate::trig::sin_cos(-seed[0]);
             ([(-seed[0], s, c); 2], 1)
         });
+        // The arm configurations (shoulder × elbow, at most 4), then each
+        // one's wrist, in separate passes: one configuration is a long
+        // chain of dependent steps, and passes let the processor overlap
+        // the configurations' chains instead of running them one by one.
+        // Each shoulder: the wrist centre and the two wrist directions
+        // after the base turn, and the elbow angles.
+        let mut elbows = [(
+            -0.0,
+            Vector3::zeros(),
+            Vector3::zeros(),
+            Vector3::zeros(),
+            (0.0, 0.0, 1.0),
+        ); 4];
+        let mut count = 0;
         for &(t0, s0, c0) in &t0s[..k0] {
             let v = rot_sc(&h[0], s0, c0, &p16) - self.p12;
             let (t1, u1) = (rot_sc(&h[0], s0, c0, &t6), rot_sc(&h[0], s0, c0, &u6));
@@ -307,44 +321,50 @@ impl SphericalWrist {
             else {
                 continue;
             };
-            for &(q2, s2, c2) in &q2s[..k2] {
-                let reach = self.p23 + rot_sc(&h[2], s2, c2, &self.p34);
-                let (q1, s1, c1) = sp1_sc(&h[1], &reach, &v).unwrap_or_else(|| {
-                    let (s, c) = crate::trig::sin_cos(seed[1]);
-                    (seed[1], s, c)
-                });
-                // Joints 2 and 3 are parallel: one turn of their sum, whose
-                // sine and cosine follow from theirs.
-                let s2 = self.s12 * s2;
-                let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
-                let target = rot_sc(&h[1], -ss, cs, &t1);
-                let w0 = rot_sc(&h[1], -ss, cs, &u1);
-                self.wrist(&target, &w0, [-t0, q1, q2], seed, out);
+            for &q2 in &q2s[..k2] {
+                elbows[count] = (t0, v, t1, u1, q2);
+                count += 1;
             }
+        }
+        let mut arms = [(Vector3::zeros(), Vector3::zeros(), [0.0; 3]); 4];
+        for (&(t0, v, t1, u1, (q2, s2, c2)), arm) in elbows[..count].iter().zip(&mut arms) {
+            let reach = self.p23 + rot_sc(&h[2], s2, c2, &self.p34);
+            let (q1, s1, c1) = sp1_sc(&h[1], &reach, &v).unwrap_or_else(|| {
+                let (s, c) = crate::trig::sin_cos(seed[1]);
+                (seed[1], s, c)
+            });
+            // Joints 2 and 3 are parallel: one turn of their sum, whose
+            // sine and cosine follow from theirs.
+            let s2 = self.s12 * s2;
+            let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
+            let target = rot_sc(&h[1], -ss, cs, &t1);
+            let w0 = rot_sc(&h[1], -ss, cs, &u1);
+            *arm = (target, w0, [-t0, q1, q2]);
+        }
+        let mut pairs = [([((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2], 0, false); 4];
+        for (arm, pair) in arms[..count].iter().zip(&mut pairs) {
+            *pair = self.wrist_pairs(&arm.0, seed);
+        }
+        for (arm, pair) in arms[..count].iter().zip(&pairs) {
+            self.wrist_roll(pair, &arm.1, arm.2, seed, out);
         }
     }
 
-    /// The wrist's candidates for one arm configuration `arm` whose
-    /// remaining rotation R36 takes the flange axis to `target` and `u` to
-    /// `w0`: attitude matching in plane 2 (subproblem 2), then the flange
-    /// roll (subproblem 1).
+    /// The wrist's forearm and wrist angles for one arm configuration
+    /// whose remaining rotation R36 takes the flange axis to `target`:
+    /// attitude matching in plane 2 (subproblem 2). Returns the pairs
+    /// (θ4, θ5), how many, and whether the second candidate is the free
+    /// flip of the first.
     #[inline]
-    fn wrist(
-        &self,
-        target: &Vector3<f64>,
-        w0: &Vector3<f64>,
-        arm: [f64; 3],
-        seed: &[f64],
-        out: &mut Candidates,
-    ) {
+    fn wrist_pairs(&self, target: &Vector3<f64>, seed: &[f64]) -> WristPairs {
         let h = &self.h;
         let wr = &self.wrist;
         // Subproblem 2: rot(k1, θ4)·target = rot(k2, θ5)·h6.
         let a1 = wr.k1.dot(target);
-        let alpha = (a1 - wr.mu * wr.a2) / wr.s2;
-        let beta = (wr.a2 - wr.mu * a1) / wr.s2;
+        let alpha = (a1 - wr.mu * wr.a2) * wr.inv_s2;
+        let beta = (wr.a2 - wr.mu * a1) * wr.inv_s2;
         let g2 = (target.norm_squared() - alpha * alpha - beta * beta - 2.0 * alpha * beta * wr.mu)
-            / wr.n2;
+            * wr.inv_n2;
         let base = wr.k1 * alpha + wr.k2 * beta;
         let solve =
             |c: Vector3<f64>| Some((sp1_sc(&wr.k1, target, &c)?, sp1_sc(&wr.k2, &h[5], &c)?));
@@ -374,6 +394,22 @@ impl SphericalWrist {
             });
             ([((seed[3], s3, c3), q4); 2], 1)
         });
+        (pairs, count, flip)
+    }
+
+    /// The candidates of one arm configuration `arm` from its wrist pairs:
+    /// the flange roll (subproblem 1) that takes `u` to `w0` after the
+    /// arm and the pair's turns.
+    #[inline]
+    fn wrist_roll(
+        &self,
+        &(pairs, count, flip): &WristPairs,
+        w0: &Vector3<f64>,
+        arm: [f64; 3],
+        seed: &[f64],
+        out: &mut Candidates,
+    ) {
+        let h = &self.h;
         for &((q3, s3, c3), (q4, s4, c4)) in &pairs[..count] {
             let w = rot_sc(&h[4], -s4, c4, &rot_sc(&h[3], -s3, c3, w0));
             let q5 = sp1(&h[5], &self.u, &w).unwrap_or(seed[5]);
@@ -386,6 +422,10 @@ impl SphericalWrist {
         }
     }
 }
+
+/// What [`SphericalWrist::wrist_pairs`] finds: up to two (θ4, θ5) pairs,
+/// how many, and whether the flip doubles them.
+type WristPairs = ([(Angle, Angle); 2], usize, bool);
 
 impl Planar {
     fn find(axes: &[Axis], (r_home, p_home): (Matrix3<f64>, Vector3<f64>)) -> Option<Planar> {
