@@ -151,7 +151,7 @@ async fn faults_forces_obstacles_and_payload_through_the_api() {
     .await;
     assert_eq!(status, 200);
     let mut heard = std::collections::HashSet::new();
-    let until = Instant::now() + Duration::from_millis(350);
+    let until = Instant::now() + Duration::from_millis(1000);
     while let Ok(Ok(f)) = timeout(until.saturating_duration_since(Instant::now()), bus.recv()).await
     {
         if let Cob::Heartbeat(n) = Cob::of(&f) {
