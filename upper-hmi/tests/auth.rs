@@ -8,19 +8,10 @@ use upper_hmi::{AdminPassword, Config, Server};
 
 #[tokio::test]
 async fn login_sets_a_safe_cookie_and_me_and_logout_follow_it() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     assert_eq!(console.http("GET", "/api/me", None, None).await.status, 401);
 
-    let a = console
-        .http(
-            "POST",
-            "/api/login",
-            None,
-            Some(json!({"user": ADMIN.0, "password": ADMIN.1})),
-        )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+    let a = console.try_login(ADMIN.0, ADMIN.1).await.expect(200);
     assert_eq!(a.json(), json!({"user": "admin", "role": "admin"}));
     let set = a.set_cookie.clone().unwrap();
     for part in [
@@ -34,7 +25,7 @@ async fn login_sets_a_safe_cookie_and_me_and_logout_follow_it() {
     }
     let cookie = set.split(';').next().unwrap().to_string();
 
-    let me = console.http("GET", "/api/me", Some(&cookie), None).await;
+    let me = console.get_as("/api/me", &cookie).await;
     assert_eq!(me.status, 200);
     assert_eq!(me.json(), json!({"user": "admin", "role": "admin"}));
 
@@ -43,37 +34,20 @@ async fn login_sets_a_safe_cookie_and_me_and_logout_follow_it() {
         .await;
     assert_eq!(out.status, 200);
     assert!(out.set_cookie.unwrap().contains("Max-Age=0"));
-    let me = console.http("GET", "/api/me", Some(&cookie), None).await;
+    let me = console.get_as("/api/me", &cookie).await;
     assert_eq!(me.status, 401);
     assert_eq!(me.code(), "unauthorized");
     // A made-up token is no session either.
-    let me = console
-        .http("GET", "/api/me", Some("modarm_session=00ff"), None)
-        .await;
+    let me = console.get_as("/api/me", "modarm_session=00ff").await;
     assert_eq!(me.status, 401);
     console.stop().await;
 }
 
 #[tokio::test]
 async fn a_wrong_user_and_a_wrong_password_get_the_same_401() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
-    let wrong_pw = console
-        .http(
-            "POST",
-            "/api/login",
-            None,
-            Some(json!({"user": "admin", "password": "not-it-at-all"})),
-        )
-        .await;
-    let wrong_user = console
-        .http(
-            "POST",
-            "/api/login",
-            None,
-            Some(json!({"user": "nobody", "password": ADMIN.1})),
-        )
-        .await;
+    let (_master, console) = master_and_console().await;
+    let wrong_pw = console.try_login("admin", "not-it-at-all").await;
+    let wrong_user = console.try_login("nobody", ADMIN.1).await;
     for a in [&wrong_pw, &wrong_user] {
         assert_eq!(a.status, 401, "{}", a.body);
         assert_eq!(a.code(), "unauthorized");
@@ -95,8 +69,7 @@ async fn a_wrong_user_and_a_wrong_password_get_the_same_401() {
 
 #[tokio::test]
 async fn five_failures_a_minute_lock_the_address_out_with_retry_after() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     let wrong = json!({"user": "admin", "password": "wrong-password"});
     for i in 0..5 {
         let a = console
@@ -105,15 +78,7 @@ async fn five_failures_a_minute_lock_the_address_out_with_retry_after() {
         assert_eq!(a.status, 401, "failure {i}: {}", a.body);
     }
     // The sixth try is refused before the password is looked at, even the right one.
-    let a = console
-        .http(
-            "POST",
-            "/api/login",
-            None,
-            Some(json!({"user": ADMIN.0, "password": ADMIN.1})),
-        )
-        .await;
-    assert_eq!(a.status, 429, "{}", a.body);
+    let a = console.try_login(ADMIN.0, ADMIN.1).await.expect(429);
     assert_eq!(a.code(), "rate_limited");
     let secs: u64 = a.retry_after.clone().expect("Retry-After").parse().unwrap();
     assert!((1..=60).contains(&secs), "Retry-After {secs}");
@@ -126,8 +91,7 @@ async fn five_failures_a_minute_lock_the_address_out_with_retry_after() {
 
 #[tokio::test]
 async fn the_websocket_needs_a_session_and_the_consoles_origin() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     let origin = format!("http://{}", console.addr);
     assert_eq!(console.ws(None, Some(&origin)).await.err(), Some(401));
     assert_eq!(
@@ -159,8 +123,7 @@ async fn the_websocket_needs_a_session_and_the_consoles_origin() {
 
 #[tokio::test]
 async fn a_viewer_reads_and_may_stop_but_its_other_commands_never_reach_the_master() {
-    let mut master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (mut master, console) = master_and_console().await;
     let viewer = console.user("vera", "viewer").await;
     let mut b = console.browser_with(&viewer).await;
     let w = b.next().await.unwrap();
@@ -200,8 +163,7 @@ async fn a_viewer_reads_and_may_stop_but_its_other_commands_never_reach_the_mast
 
 #[tokio::test]
 async fn a_logout_stops_commands_on_an_open_socket() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     let cookie = console.login(ADMIN.0, ADMIN.1).await;
     let mut b = console.browser_with(&cookie).await;
     b.wait_link_up().await;
@@ -236,14 +198,7 @@ async fn a_console_without_an_administrator_needs_the_admin_password() {
     config.admin_password = Some(AdminPassword("second-password".into()));
     let console = Console::start_with(config).await;
     console.login("admin", "first-password").await;
-    let a = console
-        .http(
-            "POST",
-            "/api/login",
-            None,
-            Some(json!({"user": "admin", "password": "second-password"})),
-        )
-        .await;
+    let a = console.try_login("admin", "second-password").await;
     assert_eq!(a.status, 401);
     console.stop().await;
 }

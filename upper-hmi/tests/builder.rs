@@ -11,17 +11,13 @@ async fn paper_console() -> (Console, String, FakeMaster) {
     let master = FakeMaster::start_with(info).await;
     let console = Console::start(master.addr, TOKEN).await;
     let cookie = console.user("vw", "viewer").await;
-    let mut b = console.browser_with(&cookie).await;
-    b.wait_link_up().await;
+    console.linked_browser_with(&cookie).await;
     (console, cookie, master)
 }
 
 /// The paper arm as the builder describes it, from `GET /api/assemblies`.
 async fn paper_spec(console: &Console, cookie: &str) -> Value {
-    let a = console
-        .http("GET", "/api/assemblies", Some(cookie), None)
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+    let a = console.get_as("/api/assemblies", cookie).await.expect(200);
     let list = a.json()["assemblies"].as_array().unwrap().clone();
     let names: Vec<&str> = list.iter().map(|x| x["name"].as_str().unwrap()).collect();
     assert!(
@@ -37,8 +33,7 @@ async fn paper_spec(console: &Console, cookie: &str) -> Value {
 #[tokio::test]
 async fn the_running_arms_urdf_and_the_catalog_are_served_to_any_role() {
     let (console, viewer, _m) = paper_console().await;
-    let a = console.http("GET", "/api/urdf", Some(&viewer), None).await;
-    assert_eq!(a.status, 200, "{}", a.body);
+    let a = console.get_as("/api/urdf", &viewer).await.expect(200);
     assert!(a.content_type.unwrap().starts_with("application/xml"));
     assert!(
         a.body.contains("<robot") && a.body.contains("j6"),
@@ -50,10 +45,7 @@ async fn the_running_arms_urdf_and_the_catalog_are_served_to_any_role() {
         401
     );
 
-    let c = console
-        .http("GET", "/api/catalog", Some(&viewer), None)
-        .await
-        .json();
+    let c = console.get_as("/api/catalog", &viewer).await.json();
     assert!(
         c["joints"]["J110"]["rated_torque_nm"].as_f64().unwrap() > 0.0,
         "{c}"
@@ -62,18 +54,10 @@ async fn the_running_arms_urdf_and_the_catalog_are_served_to_any_role() {
     console.stop().await;
 
     // An assembly the console does not know has no URDF here, and says where to get one.
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
-    let mut b = console.browser().await;
-    b.wait_link_up().await;
-    let cookie = console.login(ADMIN.0, ADMIN.1).await;
-    let a = console.http("GET", "/api/urdf", Some(&cookie), None).await;
-    assert_eq!(
-        (a.status, a.code()),
-        (404, "not_found".into()),
-        "{}",
-        a.body
-    );
+    let (_master, console) = master_and_console().await;
+    let (cookie, _b) = console.linked_browser().await;
+    let a = console.get_as("/api/urdf", &cookie).await;
+    let a = a.expect_error(404, "not_found");
     assert!(
         a.body.contains("test-2dof") && a.body.contains("builder"),
         "{}",
@@ -88,14 +72,9 @@ async fn the_builder_checks_computes_and_exports_an_assembly() {
     let spec = paper_spec(&console, &viewer).await;
 
     let a = console
-        .http(
-            "POST",
-            "/api/builder/check",
-            Some(&viewer),
-            Some(spec.clone()),
-        )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+        .post_as("/api/builder/check", &viewer, spec.clone())
+        .await
+        .expect(200);
     let v = a.json();
     assert_eq!(
         (v["valid"].clone(), v["dof"].clone()),
@@ -108,35 +87,32 @@ async fn the_builder_checks_computes_and_exports_an_assembly() {
     // and IK back to a set of joints that reaches the same pose.
     let q = json!([0.3, -1.2, 1.0, 0.4, 0.5, -0.6]);
     let a = console
-        .http(
-            "POST",
+        .post_as(
             "/api/builder/fk",
-            Some(&viewer),
-            Some(json!({"assembly": spec, "joints": q})),
+            &viewer,
+            json!({"assembly": spec, "joints": q}),
         )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+        .await
+        .expect(200);
     let pose = a.json();
     assert_eq!(pose["frames"].as_array().unwrap().len(), 6);
     let a = console
-        .http(
-            "POST",
+        .post_as(
             "/api/builder/ik",
-            Some(&viewer),
-            Some(json!({"assembly": spec, "target": {"position": pose["position"], "rpy": pose["rpy"]}})),
+            &viewer,
+            json!({"assembly": spec, "target": {"position": pose["position"], "rpy": pose["rpy"]}}),
         )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+        .await
+        .expect(200);
     let ik = a.json();
     let sols = ik["solutions"].as_array().unwrap();
     assert!(!sols.is_empty(), "{ik}");
     for s in sols {
         let a = console
-            .http(
-                "POST",
+            .post_as(
                 "/api/builder/fk",
-                Some(&viewer),
-                Some(json!({"assembly": spec, "joints": s["q"]})),
+                &viewer,
+                json!({"assembly": spec, "joints": s["q"]}),
             )
             .await
             .json();
@@ -147,24 +123,14 @@ async fn the_builder_checks_computes_and_exports_an_assembly() {
     }
 
     let a = console
-        .http(
-            "POST",
-            "/api/builder/urdf",
-            Some(&viewer),
-            Some(spec.clone()),
-        )
+        .post_as("/api/builder/urdf", &viewer, spec.clone())
         .await;
     assert_eq!(a.status, 200);
     assert!(a.body.contains("<robot"));
     let a = console
-        .http(
-            "POST",
-            "/api/builder/export",
-            Some(&viewer),
-            Some(spec.clone()),
-        )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+        .post_as("/api/builder/export", &viewer, spec.clone())
+        .await
+        .expect(200);
     assert!(
         a.body.contains("[[module]]") && a.body.contains("name = \"paper-6dof\""),
         "{}",
@@ -179,21 +145,14 @@ async fn the_builder_says_what_is_wrong_with_a_description() {
     let mut spec = paper_spec(&console, &viewer).await;
     spec["modules"][0]["size"] = json!("J999");
     let a = console
-        .http(
-            "POST",
-            "/api/builder/check",
-            Some(&viewer),
-            Some(spec.clone()),
-        )
+        .post_as("/api/builder/check", &viewer, spec.clone())
         .await;
     assert_eq!(a.status, 200);
     let v = a.json();
     assert_eq!(v["valid"], false);
     assert!(v["errors"][0].as_str().unwrap().contains("J999"), "{v}");
     for path in ["/api/builder/urdf", "/api/builder/export"] {
-        let a = console
-            .http("POST", path, Some(&viewer), Some(spec.clone()))
-            .await;
+        let a = console.post_as(path, &viewer, spec.clone()).await;
         assert_eq!(
             (a.status, a.code()),
             (422, "invalid_assembly".into()),
@@ -202,23 +161,21 @@ async fn the_builder_says_what_is_wrong_with_a_description() {
         );
     }
     let a = console
-        .http(
-            "POST",
+        .post_as(
             "/api/builder/check",
-            Some(&viewer),
-            Some(json!({"name": "x", "mods": []})),
+            &viewer,
+            json!({"name": "x", "mods": []}),
         )
         .await;
-    assert_eq!((a.status, a.code()), (400, "bad_request".into()));
+    let a = a.expect_error(400, "bad_request");
     assert!(a.body.contains("modules"), "{}", a.body);
 
     let good = paper_spec(&console, &viewer).await;
     let a = console
-        .http(
-            "POST",
+        .post_as(
             "/api/builder/fk",
-            Some(&viewer),
-            Some(json!({"assembly": good, "joints": [0.0]})),
+            &viewer,
+            json!({"assembly": good, "joints": [0.0]}),
         )
         .await;
     assert_eq!(a.status, 400);

@@ -14,8 +14,7 @@ use upper_hmi::{Config, Server};
 
 #[tokio::test]
 async fn a_browser_gets_the_welcome_then_telemetry() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     let mut b = console.browser().await;
     let welcome = b.next().await.unwrap();
     assert_eq!(welcome["type"], "welcome", "{welcome}");
@@ -44,8 +43,7 @@ async fn a_browser_gets_the_welcome_then_telemetry() {
 
 #[tokio::test]
 async fn a_request_is_relayed_with_a_new_id_and_answered_once_with_the_browsers_id() {
-    let mut master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (mut master, console) = master_and_console().await;
     let mut b = console.browser().await;
     b.wait_link_up().await;
     b.request(424_242, "enable", json!({})).await;
@@ -67,8 +65,7 @@ async fn a_request_is_relayed_with_a_new_id_and_answered_once_with_the_browsers_
 
 #[tokio::test]
 async fn two_browsers_using_the_same_id_each_get_their_own_response() {
-    let mut master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (mut master, console) = master_and_console().await;
     let mut a = console.browser().await;
     let mut b = console.browser().await;
     a.wait_link_up().await;
@@ -102,8 +99,7 @@ async fn two_browsers_using_the_same_id_each_get_their_own_response() {
 
 #[tokio::test]
 async fn a_dropped_link_answers_requests_in_flight_and_reconnects_with_the_same_client_id() {
-    let mut master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (mut master, console) = master_and_console().await;
     let mut b = console.browser().await;
     b.wait_link_up().await;
     let Seen::Hello {
@@ -171,8 +167,7 @@ async fn a_dropped_link_answers_requests_in_flight_and_reconnects_with_the_same_
 
 #[tokio::test]
 async fn malformed_browser_messages_get_bad_request_and_the_socket_stays() {
-    let mut master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (mut master, console) = master_and_console().await;
     let mut b = console.browser().await;
     b.wait_link_up().await;
 
@@ -244,8 +239,7 @@ async fn a_wrong_token_is_shown_as_the_link_detail() {
 
 #[tokio::test]
 async fn the_page_health_and_metrics_are_served() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     let mut b = console.browser().await;
     b.wait_link_up().await;
 
@@ -262,7 +256,7 @@ async fn the_page_health_and_metrics_are_served() {
     }
     // With one, the browser app is served (its content is the web app's own).
     let cookie = console.login(ADMIN.0, ADMIN.1).await;
-    let a = console.http("GET", "/", Some(&cookie), None).await;
+    let a = console.get_as("/", &cookie).await;
     assert_eq!(a.status, 200, "{a:?}");
     assert!(a.content_type.unwrap_or_default().starts_with("text/html"));
     assert_eq!(console.get("/nope").await.0, 404);
@@ -283,8 +277,7 @@ async fn the_page_health_and_metrics_are_served() {
 
 #[tokio::test]
 async fn shutdown_closes_browsers_and_returns() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (_master, console) = master_and_console().await;
     let mut b = console.browser().await;
     b.wait_link_up().await;
     console.stop().await;
@@ -318,8 +311,7 @@ async fn a_busy_port_and_an_empty_token_are_clear_errors() {
 
 #[tokio::test]
 async fn the_console_holds_the_operator_role_only_while_a_browser_is_connected() {
-    let mut master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (mut master, console) = master_and_console().await;
     let hello = |s: Seen| match s {
         Seen::Hello { role, .. } => role,
         other => panic!("expected a hello, got {other:?}"),

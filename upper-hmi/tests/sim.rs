@@ -2,8 +2,6 @@
 
 mod common;
 
-use std::time::Duration;
-
 use common::*;
 use serde_json::json;
 use tokio::net::TcpListener;
@@ -47,28 +45,26 @@ async fn the_panel_reaches_drive_sim_only_through_the_console_and_as_an_operator
     let op = console.login(ADMIN.0, ADMIN.1).await;
     let viewer = console.user("vi", "viewer").await;
 
-    let a = console.http("GET", "/api/sim", Some(&viewer), None).await;
+    let a = console.get_as("/api/sim", &viewer).await;
     assert_eq!(a.json()["configured"], true);
     // drive-sim needs a moment to come up; the viewer may read its state.
-    let deadline = tokio::time::Instant::now() + WAIT;
-    let state = loop {
-        let a = console
-            .http("GET", "/api/sim/state", Some(&viewer), None)
-            .await;
+    let state = eventually("drive-sim's state through the console", || async {
+        let a = console.get_as("/api/sim/state", &viewer).await;
         if a.status == 200 {
-            break a.json();
+            Ok(a.json())
+        } else {
+            Err(format!("{a:?}"))
         }
-        assert!(tokio::time::Instant::now() < deadline, "{a:?}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    })
+    .await;
     assert_eq!(state["joints"].as_array().unwrap().len(), 6, "{state}");
 
     let force =
         json!({"link":"flange","force":[0.0,0.0,-5.0],"torque":[0.0,0.0,0.0],"duration_s":0.5});
     let a = console
-        .http("POST", "/api/sim/force", Some(&viewer), Some(force.clone()))
+        .post_as("/api/sim/force", &viewer, force.clone())
         .await;
-    assert_eq!((a.status, a.code()), (403, "forbidden".into()));
+    a.expect_error(403, "forbidden");
     assert_eq!(
         console
             .http("POST", "/api/sim/force", None, Some(force.clone()))
@@ -76,80 +72,53 @@ async fn the_panel_reaches_drive_sim_only_through_the_console_and_as_an_operator
             .status,
         401
     );
-    let a = console
-        .http("POST", "/api/sim/force", Some(&op), Some(force))
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+    console
+        .post_as("/api/sim/force", &op, force)
+        .await
+        .expect(200);
 
     let table = json!({"kind":"plane","point":[0.0,0.0,0.05],"normal":[0.0,0.0,1.0],"stiffness":20000.0,"damping":200.0});
     let a = console
-        .http("POST", "/api/sim/obstacles", Some(&op), Some(table))
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+        .post_as("/api/sim/obstacles", &op, table)
+        .await
+        .expect(200);
     let id = a.json()["id"].as_u64().expect("an obstacle id");
     let a = console
-        .http(
-            "DELETE",
-            &format!("/api/sim/obstacles/{id}"),
-            Some(&op),
-            None,
-        )
+        .delete_as(&format!("/api/sim/obstacles/{id}"), &op)
         .await;
     assert!(a.status == 200 || a.status == 204, "{a:?}");
     // drive-sim's own refusal is passed through as it is.
     let a = console
-        .http(
-            "DELETE",
-            &format!("/api/sim/obstacles/{id}"),
-            Some(&op),
-            None,
-        )
-        .await;
-    assert_eq!(a.status, 404, "{}", a.body);
+        .delete_as(&format!("/api/sim/obstacles/{id}"), &op)
+        .await
+        .expect(404);
     assert!(a.body.contains("no obstacle"), "{}", a.body);
-    let a = console
-        .http("DELETE", "/api/sim/obstacles/..%2Fstate", Some(&op), None)
-        .await;
-    assert_eq!(a.status, 400, "{}", a.body);
+    console
+        .delete_as("/api/sim/obstacles/..%2Fstate", &op)
+        .await
+        .expect(400);
 
     let a = console
-        .http(
-            "POST",
-            "/api/sim/faults",
-            Some(&op),
-            Some(json!({"joint":2,"kind":"melted"})),
-        )
-        .await;
-    assert_eq!(a.status, 400, "{}", a.body);
+        .post_as("/api/sim/faults", &op, json!({"joint":2,"kind":"melted"}))
+        .await
+        .expect(400);
     assert!(a.body.contains("error"), "{}", a.body);
-    let a = console
-        .http(
-            "POST",
-            "/api/sim/faults",
-            Some(&op),
-            Some(json!({"joint":2,"kind":"encoder"})),
-        )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
-    let a = console
-        .http("DELETE", "/api/sim/faults", Some(&op), None)
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
-    let a = console
-        .http(
-            "POST",
+    console
+        .post_as("/api/sim/faults", &op, json!({"joint":2,"kind":"encoder"}))
+        .await
+        .expect(200);
+    console.delete_as("/api/sim/faults", &op).await.expect(200);
+    console
+        .post_as(
             "/api/sim/payload",
-            Some(&op),
-            Some(json!({"mass_kg":1.0,"com":[0.0,0.0,0.05]})),
+            &op,
+            json!({"mass_kg":1.0,"com":[0.0,0.0,0.05]}),
         )
-        .await;
-    assert_eq!(a.status, 200, "{}", a.body);
+        .await
+        .expect(200);
 
     // Every state-changing call is in the audit log with its outcome.
-    let log = console
-        .http("GET", "/api/audit?limit=50", Some(&op), None)
-        .await
-        .json();
+    let log = console.get_as("/api/audit?limit=50", &op).await.json();
     let sims: Vec<_> = log["entries"]
         .as_array()
         .unwrap()
@@ -171,14 +140,10 @@ async fn the_panel_reaches_drive_sim_only_through_the_console_and_as_an_operator
 
 #[tokio::test]
 async fn without_a_simulator_the_panel_says_so_and_a_dead_one_is_a_502() {
-    let master = FakeMaster::start().await;
-    let console = Console::start(master.addr, TOKEN).await;
+    let (master, console) = master_and_console().await;
     let op = console.login(ADMIN.0, ADMIN.1).await;
     assert_eq!(
-        console
-            .http("GET", "/api/sim", Some(&op), None)
-            .await
-            .json()["configured"],
+        console.get_as("/api/sim", &op).await.json()["configured"],
         false
     );
     for (method, path) in [("GET", "/api/sim/state"), ("DELETE", "/api/sim/faults")] {
@@ -195,13 +160,8 @@ async fn without_a_simulator_the_panel_says_so_and_a_dead_one_is_a_502() {
     config.sim_url = Some(url);
     let console = Console::start_with(config).await;
     let op = console.login(ADMIN.0, ADMIN.1).await;
-    let a = console.http("GET", "/api/sim/state", Some(&op), None).await;
-    assert_eq!(
-        (a.status, a.code()),
-        (502, "unavailable".into()),
-        "{}",
-        a.body
-    );
+    let a = console.get_as("/api/sim/state", &op).await;
+    let a = a.expect_error(502, "unavailable");
     assert!(a.body.contains("is drive-sim running"), "{}", a.body);
     console.stop().await;
 

@@ -9,8 +9,9 @@ use std::time::Duration;
 
 use futures::{SinkExt, StreamExt};
 use proto::hmi::{
-    self, AssemblyInfo, ClientMessage, ErrorBody, ErrorCode, JointInfo, JointTelemetry,
-    OperatorState, Request, Response, Role, ServerMessage, TcpPose, Telemetry, Welcome,
+    self, AssemblyInfo, ClientMessage, ControlMode, ErrorBody, ErrorCode, ForceTelemetry,
+    JointInfo, JointTelemetry, OperatorState, ProgramState, ProgramTelemetry, Request, Response,
+    Role, ServerMessage, TcpPose, Telemetry, Welcome,
 };
 use serde_json::{json, Value};
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
@@ -41,6 +42,12 @@ pub enum Seen {
 }
 
 /// A minimal master-pc: checks the token, welcomes, streams telemetry, answers requests.
+///
+/// Its telemetry follows the program and mode requests it accepted, the way the real
+/// master's does (DESIGN.md §2.1): after `run_program` a `program` part (running, waypoint
+/// 0 of the count sent), paused and running again on `pause_program` / `resume_program`,
+/// stopped on `stop`; after `set_mode` a `force` part with the mode (and a force mode's
+/// `setpoint_n`). It moves nothing, so a program never gets past its first waypoint.
 pub struct FakeMaster {
     pub addr: SocketAddr,
     pub seen: mpsc::UnboundedReceiver<Seen>,
@@ -140,6 +147,64 @@ pub fn telemetry(seq: u64) -> Telemetry {
     }
 }
 
+/// What the fake master's telemetry says of programs and modes, changed by the requests it accepts.
+#[derive(Debug, Default)]
+struct Modes {
+    program: Option<ProgramTelemetry>,
+    force: Option<ForceTelemetry>,
+}
+
+impl Modes {
+    /// Follows an accepted request.
+    fn follow(&mut self, request: &Request) {
+        let set = |p: &mut Option<ProgramTelemetry>, state| {
+            if let Some(p) = p {
+                p.state = state;
+            }
+        };
+        match request.op.as_str() {
+            "run_program" => {
+                self.program = Some(ProgramTelemetry {
+                    name: request.args["name"].as_str().map(str::to_string),
+                    index: 0,
+                    count: request.args["waypoints"].as_array().map_or(0, Vec::len),
+                    state: ProgramState::Running,
+                    message: None,
+                })
+            }
+            "pause_program" => set(&mut self.program, ProgramState::Paused),
+            "resume_program" => set(&mut self.program, ProgramState::Running),
+            "stop" => {
+                if let Some(p) = &mut self.program {
+                    if matches!(p.state, ProgramState::Running | ProgramState::Paused) {
+                        p.state = ProgramState::Stopped;
+                        p.message = Some("stopped by the operator".into());
+                    }
+                }
+            }
+            "set_mode" => {
+                let mode = serde_json::from_value(request.args["mode"].clone())
+                    .unwrap_or(ControlMode::Position);
+                self.force = Some(ForceTelemetry {
+                    mode,
+                    wrench: [0.0, 0.0, -1.5, 0.0, 0.0, 0.0],
+                    setpoint_n: (mode == ControlMode::Force)
+                        .then(|| request.args["params"]["setpoint_n"].as_f64())
+                        .flatten(),
+                });
+            }
+            _ => {}
+        }
+    }
+
+    fn telemetry(&self, seq: u64) -> Telemetry {
+        let mut t = telemetry(seq);
+        t.program = self.program.clone();
+        t.force = self.force.clone();
+        t
+    }
+}
+
 pub async fn fake_connection(
     conn: usize,
     stream: TcpStream,
@@ -185,11 +250,12 @@ pub async fn fake_connection(
     }
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     let mut seq = 0;
+    let mut modes = Modes::default();
     loop {
         let out = tokio::select! {
             _ = tick.tick() => {
                 seq += 1;
-                ServerMessage::Telemetry(telemetry(seq))
+                ServerMessage::Telemetry(modes.telemetry(seq))
             }
             line = lines.next_line() => {
                 let Ok(Some(line)) = line else { return };
@@ -197,6 +263,7 @@ pub async fn fake_connection(
                     Ok(ClientMessage::Request(request)) => {
                         let op = request.op.clone();
                         let id = request.id;
+                        modes.follow(&request);
                         let _ = seen.send(Seen::Request { conn, request });
                         if op == HELD_OP {
                             continue;
@@ -230,6 +297,36 @@ pub struct Answer {
 }
 
 impl Answer {
+    /// Asserts the status (saying the body when it differs) and returns the answer.
+    #[track_caller]
+    pub fn expect(self, status: u16) -> Answer {
+        assert_eq!(self.status, status, "{}", self.body);
+        self
+    }
+
+    /// Asserts an error answer's status and code and returns it.
+    #[track_caller]
+    pub fn expect_error(self, status: u16, code: &str) -> Answer {
+        assert_eq!(
+            (self.status, self.code().as_str()),
+            (status, code),
+            "{}",
+            self.body
+        );
+        self
+    }
+
+    /// Asserts that the body says `says` and returns the answer.
+    #[track_caller]
+    pub fn saying(self, says: &str) -> Answer {
+        assert!(
+            self.body.contains(says),
+            "not saying {says:?}: {}",
+            self.body
+        );
+        self
+    }
+
     /// The body as JSON.
     pub fn json(&self) -> Value {
         serde_json::from_str(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.body))
@@ -242,6 +339,32 @@ impl Answer {
             .unwrap_or("")
             .to_string()
     }
+}
+
+/// Polls `probe` every 50 ms until it gives a value, for at most [`WAIT`]; `what` names it in the panic.
+pub async fn eventually<T, F, Fut>(what: &str, mut probe: F) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, String>>,
+{
+    let deadline = tokio::time::Instant::now() + WAIT;
+    loop {
+        match probe().await {
+            Ok(v) => return v,
+            Err(last) => assert!(
+                tokio::time::Instant::now() < deadline,
+                "{what} did not happen in time; last seen: {last}"
+            ),
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// A fake master and a console linked to it with the right token: how most tests begin.
+pub async fn master_and_console() -> (FakeMaster, Console) {
+    let master = FakeMaster::start().await;
+    let console = Console::start(master.addr, TOKEN).await;
+    (master, console)
 }
 
 /// A running console.
@@ -330,21 +453,67 @@ impl Console {
         .unwrap()
     }
 
+    /// `GET path` with a cookie.
+    pub async fn get_as(&self, path: &str, cookie: &str) -> Answer {
+        self.http("GET", path, Some(cookie), None).await
+    }
+
+    /// `PUT path` with a cookie and a JSON body.
+    pub async fn put_as(&self, path: &str, cookie: &str, body: Value) -> Answer {
+        self.http("PUT", path, Some(cookie), Some(body)).await
+    }
+
+    /// `POST path` with a cookie and a JSON body.
+    pub async fn post_as(&self, path: &str, cookie: &str, body: Value) -> Answer {
+        self.http("POST", path, Some(cookie), Some(body)).await
+    }
+
+    /// `DELETE path` with a cookie.
+    pub async fn delete_as(&self, path: &str, cookie: &str) -> Answer {
+        self.http("DELETE", path, Some(cookie), None).await
+    }
+
+    /// The audit log's newest entries, up to 200, as `cookie` reads them.
+    pub async fn audit(&self, cookie: &str) -> Vec<Value> {
+        let a = self
+            .get_as("/api/audit?limit=200", cookie)
+            .await
+            .expect(200);
+        a.json()["entries"].as_array().unwrap().clone()
+    }
+
+    /// Polls the audit log until an entry satisfies `pred` (the log is written off the relay's thread).
+    pub async fn audit_until(&self, cookie: &str, pred: impl Fn(&Value) -> bool) -> Value {
+        eventually("the audit entry", || async {
+            let entries = self.audit(cookie).await;
+            entries
+                .iter()
+                .find(|e| pred(e))
+                .cloned()
+                .ok_or_else(|| format!("{entries:#?}"))
+        })
+        .await
+    }
+
     pub async fn get(&self, path: &str) -> (u16, String) {
         let a = self.http("GET", path, None, None).await;
         (a.status, a.body)
     }
 
+    /// `POST /api/login` with a user name and password, whatever the answer.
+    pub async fn try_login(&self, user: &str, password: &str) -> Answer {
+        self.http(
+            "POST",
+            "/api/login",
+            None,
+            Some(json!({"user": user, "password": password})),
+        )
+        .await
+    }
+
     /// Logs in and returns the `Cookie` header value to send.
     pub async fn login(&self, user: &str, password: &str) -> String {
-        let a = self
-            .http(
-                "POST",
-                "/api/login",
-                None,
-                Some(json!({"user": user, "password": password})),
-            )
-            .await;
+        let a = self.try_login(user, password).await;
         assert_eq!(a.status, 200, "login as {user}: {}", a.body);
         let c = a.set_cookie.expect("login sets a cookie");
         c.split(';').next().unwrap().trim().to_string()
@@ -370,6 +539,20 @@ impl Console {
     pub async fn browser(&self) -> Browser {
         let cookie = self.login(ADMIN.0, ADMIN.1).await;
         self.browser_with(&cookie).await
+    }
+
+    /// The administrator's cookie and a browser of theirs whose master link is up.
+    pub async fn linked_browser(&self) -> (String, Browser) {
+        let cookie = self.login(ADMIN.0, ADMIN.1).await;
+        let b = self.linked_browser_with(&cookie).await;
+        (cookie, b)
+    }
+
+    /// A browser with `cookie` whose master link is up.
+    pub async fn linked_browser_with(&self, cookie: &str) -> Browser {
+        let mut b = self.browser_with(cookie).await;
+        b.wait_link_up().await;
+        b
     }
 
     /// A browser with `cookie`, from this console's own origin.
@@ -478,6 +661,29 @@ impl Browser {
     pub async fn request(&mut self, id: u64, op: &str, args: Value) {
         self.send(json!({"type":"request","id":id,"op":op,"args":args}).to_string())
             .await;
+    }
+
+    /// Sends a request and returns its response.
+    pub async fn call(&mut self, id: u64, op: &str, args: Value) -> Value {
+        self.request(id, op, args).await;
+        let r = self.next_of("response").await;
+        assert_eq!(r["id"], id, "{r}");
+        r
+    }
+
+    /// Reads telemetry until a sample satisfies `pred`, and returns it.
+    pub async fn telemetry_until(&mut self, pred: impl Fn(&Value) -> bool) -> Value {
+        let deadline = tokio::time::Instant::now() + WAIT;
+        loop {
+            let t = self.next_of("telemetry").await;
+            if pred(&t) {
+                return t;
+            }
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "no such telemetry in time; the last: {t}"
+            );
+        }
     }
 
     /// Every response that arrives within `window`.
