@@ -1,8 +1,10 @@
 //! End to end in a real browser: Debian's Chromium, driven by playwright-core
 //! (tests/browser/console-ui.mjs), uses the operator console against a real `modarm up`: a wrong
 //! password is refused, the admin logs in, enables, jogs a joint, sends a MoveJ and sees the 3D
-//! view's joint values arrive, teaches two waypoints, saves and runs them, triggers the
-//! emergency stop and sees its alarm, and a viewer's move is refused. Screenshots of the main
+//! view's joint values arrive, teaches two waypoints, saves them, runs them and sees the
+//! progress reach done, pauses and resumes a run, hand-guides from the force panel and goes
+//! back to position, triggers the emergency stop and sees its alarm, and a viewer's move is
+//! refused (and sees the program and force controls disabled). Screenshots of the main
 //! views go to `$CARGO_TARGET_TMPDIR/screenshots`.
 //!
 //! A browser that cannot start fails this test; it never skips.
@@ -94,18 +96,25 @@ fn operator_console_in_chromium() {
             "step {step:?} did not pass:\n{text}"
         );
     }
-    // Running a program needs master-pc's run_program; until it has one, the step reports
-    // master-pc's unknown_op answer instead of passing (and this test says so).
-    let run = "run the program";
-    if text.contains(&format!("step: {run} UNAVAILABLE")) {
-        println!(
-            "NOTE: {run}: master-pc does not run programs yet (run_program answered unknown_op)"
-        );
-    } else {
-        assert!(
-            text.contains(&format!("step: {run} ok")),
-            "step {run:?} did not pass:\n{text}"
-        );
+    // These need master-pc's run_program, pause_program and set_mode. A step whose op the
+    // master answers with unknown_op (it does not have it in this build) reports UNAVAILABLE,
+    // apart from passes and failures, and this test says so; any other outcome must pass.
+    for step in [
+        "run the program and see it finish",
+        "pause and resume the program",
+        "force panel: hand guide, then Position",
+    ] {
+        if let Some(line) = text
+            .lines()
+            .find(|l| l.starts_with(&format!("step: {step} UNAVAILABLE")))
+        {
+            println!("NOTE: {step}: master-pc does not have the operation yet ({line})");
+        } else {
+            assert!(
+                text.contains(&format!("step: {step} ok")),
+                "step {step:?} did not pass:\n{text}"
+            );
+        }
     }
     sys.stop();
 }

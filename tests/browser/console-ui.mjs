@@ -1,7 +1,8 @@
 // Drives the operator console in real Chromium against a running `modarm up`: a wrong password
 // refused, log in, enable, jog a joint, MoveJ with the 3D view following, teach two waypoints,
-// save and run them, the emergency stop and its alarm, a viewer's move refused. Screenshots go
-// to SHOT_DIR.
+// save, run them to the end, pause and resume a run, hand guiding and back to position, the
+// emergency stop and its alarm, a viewer's move refused. Screenshots go to SHOT_DIR.
+// A step the master cannot do yet (it answers unknown_op) prints `step: NAME UNAVAILABLE: …`.
 //
 // Usage: node console-ui.mjs SHOT_DIR, then lines on stdin: the console's URL, then the admin
 // password. Chromium is started before the URL is read, so that its start-up (a second or more
@@ -234,19 +235,113 @@ try {
     await shot('programs');
   });
 
-  await step('run the program', async () => {
-    await page.click('#btn-program-run');
-    await page.waitForFunction(() => !/running/.test(document.querySelector('#program-status').textContent), null, { timeout: 10000 });
-    const status = await page.textContent('#program-status');
-    if (/not run: unknown_op/.test(status)) {
-      // master-pc answers run_program with unknown_op until it runs programs: say so, apart
-      // from passes and failures, and let the test binary report it.
-      throw Object.assign(new Error(status), { unavailable: true });
+  /** Throws an `unavailable` error when the master answered `op` with unknown_op (it does not have it yet). */
+  const unavailableIf = async (op) => {
+    const refused = await page.evaluate((o) => [...document.querySelectorAll('#log li')].map((li) => li.textContent)
+      .find((t) => new RegExp(`${o} #\\d+ failed: unknown_op`).test(t)), op);
+    if (refused) throw Object.assign(new Error(refused), { unavailable: true });
+  };
+  const enabled = (id) => page.evaluate((i) => !document.querySelector(i).disabled, id);
+  const buttons = async () => Object.fromEntries(await Promise.all(['run', 'pause', 'resume', 'stop']
+    .map(async (b) => [b, await enabled(`#btn-program-${b}`)])));
+  const programState = () => page.textContent('#program-state');
+  /** Waits for the program state `want`, or for the master's refusal of `op`. */
+  const programStateIs = async (want, op, timeout = 60000) => {
+    await page.waitForFunction(([w, o]) => document.querySelector('#program-state').textContent.trim() === w
+      || [...document.querySelectorAll('#log li')].some((li) => new RegExp(`${o} #\\d+ failed`).test(li.textContent)), [want, op], { timeout });
+    await unavailableIf(op);
+    const now = (await programState()).trim();
+    if (now !== want) throw new Error(`the program is ${now}, not ${want}: ${await page.textContent('#program-status')}`);
+  };
+  const jointsAt = (t, tol, timeout = 30000) => page.waitForFunction(([want, d]) => want.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < d), [t, tol], { timeout });
+
+  /** Clicks a button that must be enabled now; a disabled one fails the step with the reason it shows. */
+  const press = async (id) => {
+    if (!(await enabled(id))) throw new Error(`${id} is disabled: ${await page.getAttribute(id, 'title')}`);
+    await page.click(id);
+  };
+
+  await step('run the program and see it finish', async () => {
+    await page.click('#tab-programs');
+    const before = await buttons();
+    if (JSON.stringify(before) !== JSON.stringify({ run: true, pause: false, resume: false, stop: false })) {
+      throw new Error(`before the run the buttons are ${JSON.stringify(before)}; only Run should be enabled`);
     }
+    await page.click('#btn-program-run');
+    // While it runs: the progress names the waypoint, its row is highlighted, Run is off and Pause on.
+    await page.waitForFunction(() => document.querySelector('#program-state').textContent.trim() === 'running'
+      && document.querySelector('#waypoints tr.current') && !document.querySelector('#btn-program-pause').disabled
+      && document.querySelector('#btn-program-run').disabled
+      || /failed/.test(document.querySelector('#program-status').textContent + [...document.querySelectorAll('#log li')].slice(0, 3).map((li) => li.textContent).join(' ')), null, { timeout: 20000 });
+    await unavailableIf('run_program');
+    const status = await page.textContent('#program-status');
     if (/not run/.test(status)) throw new Error(`run_program: ${status}`);
-    // The arm goes to the first waypoint, then back to the second, where it stops.
-    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.5), first, { timeout: 30000 });
-    await page.waitForFunction((t) => t.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < 0.05), second, { timeout: 30000 });
+    console.log(`program running: ${status}`);
+    await shot('program-running');
+    await programStateIs('done', 'run_program');
+    const index = (await page.textContent('#program-index')).trim();
+    if (index !== '2 of 2') throw new Error(`done, but the progress shows waypoint ${index}`);
+    // The arm went to the first waypoint and back to the second, where the program ends.
+    await jointsAt(second, 0.05);
+    await stateIs('enabled', 10000);
+    const after = await buttons();
+    if (!after.run || after.pause || after.resume || after.stop) throw new Error(`after the run the buttons are ${JSON.stringify(after)}`);
+    console.log(`program done: ${await page.textContent('#program-status')}`);
+    await shot('program-done');
+  });
+
+  await step('pause and resume the program', async () => {
+    await page.click('#tab-programs');
+    // Slowly, so that there is time to pause on the way: speed 0.1 for both waypoints.
+    for (const i of [0, 1]) {
+      await page.fill(`#wp-speed-${i}`, '0.1');
+      await page.dispatchEvent(`#wp-speed-${i}`, 'change');
+    }
+    await press('#btn-program-run');
+    await programStateIs('running', 'run_program', 20000);
+    await press('#btn-program-pause');
+    await programStateIs('paused', 'pause_program', 15000);
+    // The arm decelerates on its path to the pause, then holds there, enabled.
+    await stateIs('enabled', 15000);
+    const paused = await buttons();
+    if (JSON.stringify(paused) !== JSON.stringify({ run: false, pause: false, resume: true, stop: true })) {
+      throw new Error(`paused, the buttons are ${JSON.stringify(paused)}; Resume and Stop should be enabled`);
+    }
+    // Paused means held: the joints stay where they are.
+    await page.waitForTimeout(500);
+    const held = await Promise.all([0, 1, 2, 3, 4, 5].map(readJoint));
+    await page.waitForTimeout(800);
+    const later = await Promise.all([0, 1, 2, 3, 4, 5].map(readJoint));
+    if (held.some((v, j) => Math.abs(v - later[j]) > 0.1)) throw new Error(`paused, the arm moved from ${held} to ${later}`);
+    await shot('program-paused');
+    await press('#btn-program-resume');
+    await programStateIs('running', 'resume_program', 15000);
+    await programStateIs('done', 'resume_program', 90000);
+    await jointsAt(second, 0.05);
+  });
+
+  await step('force panel: hand guide, then Position', async () => {
+    await page.click('#tab-force');
+    const fields = await page.evaluate(() => Object.fromEntries([...document.querySelectorAll('#panel-force input')]
+      .map((i) => [i.id, [i.value, i.closest('label')?.textContent.trim()]])));
+    const want = { 'hg-mass': ['10', 'Virtual mass (kg)'], 'hg-damping': ['100', 'Damping (N·s/m)'], 'hg-max-speed': ['0.25', 'Max speed (m/s)'],
+      'force-setpoint': ['20', 'Force setpoint along tool z (N)'], 'force-max-speed': ['0.02', 'Max speed (m/s)'] };
+    for (const [id, [value, label]] of Object.entries(want)) {
+      if (!fields[id] || fields[id][0] !== value || fields[id][1] !== label) throw new Error(`#${id} is ${JSON.stringify(fields[id])}, not ${value} labelled ${label}`);
+    }
+    if (await enabled('#btn-position-mode')) throw new Error('Position is enabled while the arm is already in position control');
+    await press('#btn-hand-guide');
+    await page.waitForFunction(() => document.querySelector('#state').textContent.trim() === 'hand_guiding'
+      || [...document.querySelectorAll('#log li')].some((li) => /set_mode #\d+ failed/.test(li.textContent)), null, { timeout: 15000 });
+    await unavailableIf('set_mode');
+    await stateIs('hand_guiding', 1000);
+    await page.waitForFunction(() => document.querySelector('#mode').textContent.trim() === 'hand guide', null, { timeout: 5000 });
+    await page.waitForFunction(() => Number.isFinite(parseFloat(document.querySelector('#flange-f').textContent)), null, { timeout: 5000 });
+    console.log(`hand guiding: |F| ${await page.textContent('#flange-f')} N, mode ${await page.textContent('#mode')}`);
+    await shot('force-hand-guide');
+    await press('#btn-position-mode');
+    await stateIs('enabled');
+    await page.waitForFunction(() => document.querySelector('#mode').textContent.trim() === 'position', null, { timeout: 5000 });
   });
 
   await step('emergency stop (Escape) and its alarm', async () => {
@@ -279,11 +374,12 @@ try {
   await step('plots render', async () => {
     await page.click('#tab-plots');
     await page.waitForSelector('#plot-q canvas', { timeout: 10000 });
+    await page.waitForSelector('#plot-force canvas', { timeout: 10000 });
     await page.waitForTimeout(500);
     await shot('plots');
     const [download] = await Promise.all([page.waitForEvent('download', { timeout: 10000 }), page.click('#btn-plot-csv')]);
     const csv = readFileSync(await download.path(), 'utf8').trim().split('\n');
-    if (!csv[0].startsWith('time_s,j1_q_deg') || csv.length < 10) throw new Error(`the CSV starts ${csv.slice(0, 2).join(' / ')} and has ${csv.length} lines`);
+    if (!csv[0].startsWith('time_s,j1_q_deg') || !csv[0].includes('flange_f_n') || csv.length < 10) throw new Error(`the CSV starts ${csv.slice(0, 2).join(' / ')} and has ${csv.length} lines`);
     console.log(`plots CSV: ${csv.length - 1} samples, ${csv[0].split(',').length} columns`);
   });
 
@@ -331,6 +427,16 @@ try {
     await page.waitForURL((u) => !/\/login/.test(u.pathname), { timeout: 15000 });
     await page.waitForFunction(() => /viewer/.test(document.querySelector('#user')?.textContent ?? ''), null, { timeout: 15000 });
     await page.waitForFunction(() => document.querySelector('#telemetry-seq')?.textContent.startsWith('#'), null, { timeout: 15000 });
+    // A viewer sees the program and force controls, all of them disabled.
+    await page.click('#tab-programs');
+    for (const id of ['#btn-program-run', '#btn-program-pause', '#btn-program-resume', '#btn-program-stop']) {
+      if (await enabled(id)) throw new Error(`${id} is enabled for a viewer`);
+    }
+    await page.click('#tab-force');
+    for (const id of ['#btn-hand-guide', '#btn-force-mode', '#btn-position-mode']) {
+      if (await enabled(id)) throw new Error(`${id} is enabled for a viewer`);
+    }
+    await page.click('#tab-operate');
     await page.click('#btn-movej-current');
     await page.click('#btn-movej');
     await logHas('move_j #\\d+ failed: unauthorized');

@@ -3,6 +3,8 @@
 import { ArmView } from './view3d.js';
 import { Plots } from './plots.js';
 import { stepPose } from './pose.js';
+import { programControls, programProgress, editorShowsRun } from './program.js';
+import { HAND_GUIDE_PARAMS, FORCE_PARAMS, MODE_NAMES, modeArgs, modeControls, currentMode, wrenchSummary } from './force.js';
 
 const DEG = 180 / Math.PI;
 const ABNORMAL = new Set(['protective_stop', 'emergency_stop', 'fault', 'collision']);
@@ -37,6 +39,9 @@ const app = {
   lastFaults: '',
   waypoints: [],
   simConfigured: false,
+  programKey: null,
+  mode: 'position',
+  modeShown: null,
   ghostTarget: null,
   builderModules: [],
   catalog: null,
@@ -161,9 +166,6 @@ function onMessage(msg) {
       $('state-cause').title = msg.message;
       if (alarm) raiseAlarm(msg.kind === 'state' && msg.state ? msg.state : msg.kind, msg.message);
       if (msg.state) setState(msg.state);
-      if (['program', 'program_done', 'program_step'].includes(msg.kind) || msg.kind.startsWith('program')) {
-        $('program-status').textContent = msg.message;
-      }
       break;
     }
     default:
@@ -184,6 +186,7 @@ function setLink(connected, detail) {
     setState('disconnected');
     jog.stopAll('the master link is down');
   }
+  updateControls();
 }
 
 function setState(state) {
@@ -209,6 +212,7 @@ function setState(state) {
     notice.hidden = true;
   }
   if (state !== 'enabled' && state !== 'moving') jog.stopAll(null);
+  updateControls();
 }
 
 // ---- assembly and readouts -------------------------------------------------
@@ -295,9 +299,23 @@ function showTelemetry(t) {
     app.ghostTarget = null;
     view.setGhost(null);
   }
+  // A program or mode that changed state shows at once too, like the banner.
+  const progKey = t.program ? `${t.program.state}|${t.program.index}|${t.program.count}|${t.program.name ?? ''}` : '';
+  const modeKey = currentMode(t);
+  const modeShown = `${modeKey}|${t.force?.setpoint_n ?? ''}`;
+  const stepped = progKey !== app.programKey || modeShown !== app.modeShown;
+  app.programKey = progKey;
+  app.modeShown = modeShown;
+  app.mode = modeKey;
   const now = performance.now();
-  if (!changed && now - lastReadout < READOUT_MS) return;
+  if (!changed && !stepped && now - lastReadout < READOUT_MS) return;
   lastReadout = now;
+  if (stepped) {
+    showProgram(t.program);
+    showMode(modeKey, t);
+    updateControls();
+  }
+  showFlangeForce(t.force);
   t.joints.forEach((j, i) => {
     const prismatic = app.assembly?.joints[i]?.kind === 'prismatic';
     setText(`joint-${i}`, prismatic ? fmt(j.q * 1000, 1) : fmt(j.q * DEG, 2));
@@ -322,6 +340,87 @@ function showTelemetry(t) {
     setText('bus-status', `0x${t.bus.status.toString(16).padStart(4, '0')} / 0x${t.bus.fault.toString(16).padStart(4, '0')}`);
   }
   if (!$('panel-force').hidden) updateForceBars(t);
+}
+
+// ---- program progress, mode and what the controls allow --------------------
+
+/** Whether this browser's user may command the arm (a console without login may). */
+function canOperate() {
+  return !app.me || app.me.role !== 'viewer';
+}
+
+/** Enables a button or not, saying why not in its tooltip. */
+function allow(id, on, why) {
+  const b = $(id);
+  if (b.disabled === !on && b.title === (on ? '' : why || '')) return;
+  b.disabled = !on;
+  b.title = on ? '' : why || '';
+}
+
+/** Sets each program and mode button's enabled state from the state, the program, the mode and the role. */
+function updateControls() {
+  const ctx = { canOperate: canOperate(), linkUp: app.linkUp, state: app.state, program: app.telemetry?.program ?? null, waypointCount: app.waypoints.length };
+  const p = programControls(ctx);
+  allow('btn-program-run', p.run, p.why.run);
+  allow('btn-program-pause', p.pause, p.why.pause);
+  allow('btn-program-resume', p.resume, p.why.resume);
+  allow('btn-program-stop', p.stop, p.why.stop);
+  setText('program-controls-why', p.run || p.pause || p.resume ? '' : `Run: ${p.why.run}`);
+  const m = modeControls({ ...ctx, mode: app.mode });
+  allow('btn-hand-guide', m.handGuide, m.why.handGuide);
+  allow('btn-force-mode', m.force, m.why.force);
+  allow('btn-position-mode', m.position, m.why.position);
+  setText('mode-why', !m.handGuide ? `Hand guide, Force: ${m.why.handGuide}` : '');
+}
+
+/** The progress display and the highlighted waypoint, from the telemetry's program part. */
+function showProgram(program) {
+  const g = programProgress(program);
+  setText('program-status', g.text);
+  setText('program-run-name', program ? (program.name || '(unnamed)') : '—');
+  setText('program-index', g.index === null ? '—' : `${g.index} of ${g.count}`);
+  const state = $('program-state');
+  state.textContent = g.state || '—';
+  state.className = `program-state program-${g.state || 'none'}`;
+  $('program-bar').value = g.fraction;
+  const msg = $('program-message');
+  msg.hidden = !g.message;
+  msg.textContent = g.message ? `Ended: ${g.message}` : '';
+  highlightWaypoint(program);
+}
+
+/** Marks the waypoint the running program moves to, when the editor holds that program. */
+function highlightWaypoint(program) {
+  const g = programProgress(program);
+  const mine = editorShowsRun(program, $('program-name').value.trim(), app.waypoints.length);
+  app.waypoints.forEach((_, i) => {
+    const row = $(`wp-row-${i}`);
+    if (!row) return;
+    const on = mine && g.current === i;
+    row.classList.toggle('current', on);
+    if (on) row.setAttribute('aria-current', 'step');
+    else row.removeAttribute('aria-current');
+  });
+}
+
+/** The mode in the banner and on the force panel. */
+function showMode(mode, t) {
+  const name = MODE_NAMES[mode] || mode;
+  const setpoint = mode === 'force' && Number.isFinite(t?.force?.setpoint_n) ? ` ${fmt(t.force.setpoint_n, 1)} N` : '';
+  const banner = $('mode');
+  banner.textContent = `${name}${setpoint}`;
+  banner.className = `mode mode-${mode}`;
+  setText('force-mode', `${name}${setpoint}`);
+}
+
+/** The flange wrench readouts. */
+function showFlangeForce(force) {
+  const w = wrenchSummary(force?.wrench);
+  setText('flange-f', w ? fmt(w.force, 1) : '—');
+  setText('flange-t', w ? fmt(w.torque, 2) : '—');
+  for (const k of ['fx', 'fy', 'fz']) setText(`flange-${k}`, w ? fmt(w[k], 1) : '—');
+  for (const k of ['tx', 'ty', 'tz']) setText(`flange-${k}`, w ? fmt(w[k], 2) : '—');
+  setText('flange-setpoint', Number.isFinite(force?.setpoint_n) ? fmt(force.setpoint_n, 1) : '—');
 }
 
 function currentJoints() {
@@ -659,6 +758,8 @@ function renderWaypoints() {
     body.append(el('tr', { id: `wp-row-${i}` }, el('td', { textContent: String(i + 1) }), el('td', {}, move), el('td', {}, target), el('td', {}, speed), el('td', {}, up, down, del)));
   });
   if (!app.waypoints.length) body.append(el('tr', {}, el('td', { colSpan: 5, className: 'muted', textContent: 'no waypoints: move the arm and press Teach' })));
+  highlightWaypoint(app.telemetry?.program ?? null);
+  updateControls();
 }
 
 function teach() {
@@ -699,7 +800,6 @@ async function saveProgram() {
   const r = await api('PUT', `/api/programs/${encodeURIComponent(name)}`, { waypoints: app.waypoints });
   if (!r.ok) { log(apiError(`saving program ${name}`, r), 'err'); return; }
   log(`program ${name} saved (${app.waypoints.length} waypoints)`);
-  $('program-status').textContent = `saved ${name}`;
   refreshPrograms(name);
 }
 
@@ -726,9 +826,18 @@ async function deleteProgram() {
 
 async function runProgram() {
   if (!app.waypoints.length) { log('nothing to run: teach or load waypoints first', 'err'); return; }
-  $('program-status').textContent = `running ${app.waypoints.length} waypoints…`;
-  const r = await send('run_program', { waypoints: app.waypoints });
-  $('program-status').textContent = r.ok ? `program ${r.result?.status || 'accepted'}` : `not run: ${r.error.code}: ${r.error.message}`;
+  const name = $('program-name').value.trim();
+  const args = { waypoints: app.waypoints };
+  if (name) args.name = name;
+  setText('program-status', `${name ? `${name}: ` : ''}sent to the master (${app.waypoints.length} waypoints)…`);
+  const r = await send('run_program', args);
+  if (!r.ok) setText('program-status', `not run: ${r.error.code}: ${r.error.message}`);
+}
+
+/** Pause, Resume or Stop; the progress display follows the telemetry, a refusal is shown there too. */
+async function programCommand(op) {
+  const r = await send(op);
+  if (!r.ok) setText('program-status', `${op} refused: ${r.error.code}: ${r.error.message}`);
 }
 
 // ---- force -----------------------------------------------------------------
@@ -757,20 +866,34 @@ function updateForceBars(t) {
   $('force-norm').textContent = fmt(Math.sqrt(sum), 2);
 }
 
-function setMode() {
-  const mode = $('mode-select').value;
-  let params = {};
-  const num = (id) => Number.parseFloat($(id).value);
-  if (mode === 'hand_guide') params = { mass_kg: num('hg-mass'), damping: num('hg-damping') };
-  if (mode === 'force') params = { force_n: num('force-setpoint'), gain: num('force-gain'), max_speed: num('force-max-speed') };
-  if (Object.values(params).some((v) => !Number.isFinite(v))) { log('mode not set: every parameter needs a number', 'err'); return; }
-  send('set_mode', { mode, params });
+/** The parameter fields of both modes, labelled with their units and filled with their defaults. */
+function buildModeFields() {
+  for (const [host, spec] of [['hg-fields', HAND_GUIDE_PARAMS], ['force-fields', FORCE_PARAMS]]) {
+    const fields = $(host);
+    fields.textContent = '';
+    for (const p of spec) {
+      const input = el('input', { id: p.id, name: p.key, type: 'number', step: 'any', min: '0', value: String(p.value), inputMode: 'decimal' });
+      fields.append(el('label', {}, el('span', { textContent: `${p.label} (${p.unit})` }), input));
+    }
+  }
 }
 
-function showModeParams() {
-  const mode = $('mode-select').value;
-  $('hand-guide-params').hidden = mode !== 'hand_guide';
-  $('force-params').hidden = mode !== 'force';
+/** Sends set_mode for `mode` with the panel's parameters; a field that is not a number is named and nothing is sent. */
+async function setMode(mode) {
+  const spec = mode === 'hand_guide' ? HAND_GUIDE_PARAMS : mode === 'force' ? FORCE_PARAMS : [];
+  let args;
+  try {
+    args = modeArgs(mode, Object.fromEntries(spec.map((p) => [p.key, $(p.id).value])));
+    for (const p of spec) $(p.id).setCustomValidity('');
+  } catch (e) {
+    log(`mode not set: ${e.message}`, 'err');
+    setText('mode-why', `not sent: ${e.message}`);
+    const bad = spec.find((p) => e.message.startsWith(p.label));
+    if (bad) { $(bad.id).setCustomValidity(e.message); $(bad.id).focus(); }
+    return;
+  }
+  const r = await send('set_mode', args);
+  if (!r.ok) setText('mode-why', `set_mode ${mode} refused: ${r.error.code}: ${r.error.message}`);
 }
 
 // ---- assembly builder ------------------------------------------------------
@@ -1059,6 +1182,7 @@ async function whoAmI() {
     if (r.data.role === 'viewer') {
       log('signed in as a viewer: you see everything; the arm refuses your commands');
     }
+    updateControls();
   } else {
     $('user').textContent = 'no login on this console';
     $('btn-logout').hidden = true;
@@ -1109,11 +1233,13 @@ function wire() {
   on('btn-program-load', 'click', loadProgram);
   on('btn-program-delete', 'click', deleteProgram);
   on('btn-program-run', 'click', runProgram);
-  on('btn-program-pause', 'click', () => send('pause_program'));
-  on('btn-program-resume', 'click', () => send('resume_program'));
-  on('btn-program-stop', 'click', () => send('stop'));
-  on('mode-select', 'change', showModeParams);
-  on('btn-set-mode', 'click', setMode);
+  on('btn-program-pause', 'click', () => programCommand('pause_program'));
+  on('btn-program-resume', 'click', () => programCommand('resume_program'));
+  on('btn-program-stop', 'click', () => programCommand('stop'));
+  on('program-name', 'input', () => highlightWaypoint(app.telemetry?.program ?? null));
+  on('btn-hand-guide', 'click', () => setMode('hand_guide'));
+  on('btn-force-mode', 'click', () => setMode('force'));
+  on('btn-position-mode', 'click', () => setMode('position'));
   on('btn-ack-all', 'click', () => ack());
   on('btn-audit-refresh', 'click', refreshAudit);
   on('btn-plot-pause', 'click', () => {
@@ -1194,8 +1320,8 @@ function readMoveJQuiet() {
   return q;
 }
 
+buildModeFields();
 wire();
-showModeParams();
 renderAlarms();
 renderWaypoints();
 jog.build();
