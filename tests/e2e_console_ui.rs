@@ -84,6 +84,8 @@ fn operator_console_in_chromium() {
         "a held jog stops when the window loses focus",
         "teach two waypoints",
         "save and load the program",
+        "run the program and see it finish",
+        "pause and resume the program",
         "emergency stop (Escape) and its alarm",
         "simulator: place a table and see it",
         "plots render",
@@ -96,14 +98,10 @@ fn operator_console_in_chromium() {
             "step {step:?} did not pass:\n{text}"
         );
     }
-    // These need master-pc's run_program, pause_program and set_mode. A step whose op the
-    // master answers with unknown_op (it does not have it in this build) reports UNAVAILABLE,
-    // apart from passes and failures, and this test says so; any other outcome must pass.
-    for step in [
-        "run the program and see it finish",
-        "pause and resume the program",
-        "force panel: hand guide, then Position",
-    ] {
+    // This one needs master-pc's set_mode. While the master answers it with unknown_op (a
+    // build without the force modes), the step reports UNAVAILABLE, apart from passes and
+    // failures, and this test says so; any other outcome must pass.
+    for step in ["force panel: hand guide, then Position"] {
         if let Some(line) = text
             .lines()
             .find(|l| l.starts_with(&format!("step: {step} UNAVAILABLE")))
