@@ -47,8 +47,6 @@ export function currentMode(telemetry) {
   return 'position';
 }
 
-/** Operator states from which a force mode may be entered (or its parameters changed). */
-const ENTER = new Set(['enabled', 'hand_guiding', 'force_control']);
 
 /**
  * Which mode buttons make sense, and why not for the others.
@@ -61,8 +59,17 @@ export function modeControls(ctx) {
     return { handGuide: false, force: false, position: false, why: { handGuide: reason, force: reason, position: reason } };
   }
   const why = {};
-  const enter = ENTER.has(state);
-  if (!enter) why.handGuide = why.force = state === 'disabled' ? 'enable the drives first' : `the arm is ${state}; modes change only when it is enabled and still`;
+  // The master starts a mode only from enabled, still and in position control (another
+  // mode is left with Position first; its parameters change by leaving and entering again).
+  const inMode = state === 'hand_guiding' || state === 'force_control';
+  const enter = state === 'enabled' && mode === 'position';
+  if (!enter) {
+    if (inMode || mode !== 'position') why.handGuide = 'leave the current mode with Position first';
+    else if (state === 'disabled') why.handGuide = 'enable the drives first';
+    else if (state === 'moving') why.handGuide = 'the arm is moving; wait for it or stop it';
+    else why.handGuide = `the arm is ${state}; modes start only when it is enabled`;
+    why.force = why.handGuide;
+  }
   // Leaving a force mode is never held back while the link is up.
   const position = mode !== 'position' || state === 'hand_guiding' || state === 'force_control';
   if (!position) why.position = 'the arm is already in position control';

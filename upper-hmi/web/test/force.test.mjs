@@ -27,7 +27,11 @@ test('a parameter that is not a usable number is named and nothing is sent', () 
 test('modes are entered from enabled, and Position is always there to leave them', () => {
   const op = { canOperate: true, linkUp: true, state: 'enabled', mode: 'position' };
   assert.deepEqual(pick(modeControls(op)), { handGuide: true, force: true, position: false });
-  assert.deepEqual(pick(modeControls({ ...op, state: 'hand_guiding', mode: 'hand_guide' })), { handGuide: true, force: true, position: true });
+  // One mode to another goes through position, as the master has it.
+  const guiding = modeControls({ ...op, state: 'hand_guiding', mode: 'hand_guide' });
+  assert.deepEqual(pick(guiding), { handGuide: false, force: false, position: true });
+  assert.match(guiding.why.force, /Position first/);
+  assert.match(modeControls({ ...op, state: 'moving' }).why.handGuide, /moving/);
   // Even in a stop, a mode other than position can be left.
   assert.deepEqual(pick(modeControls({ ...op, state: 'protective_stop', mode: 'force' })), { handGuide: false, force: false, position: true });
   assert.match(modeControls({ ...op, state: 'disabled' }).why.handGuide, /enable the drives/);
