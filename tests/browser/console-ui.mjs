@@ -338,6 +338,8 @@ try {
     await page.waitForFunction(() => document.querySelector('#mode').textContent.trim() === 'hand guide', null, { timeout: 5000 });
     await page.waitForFunction(() => Number.isFinite(parseFloat(document.querySelector('#flange-f').textContent)), null, { timeout: 5000 });
     console.log(`hand guiding: |F| ${await page.textContent('#flange-f')} N, mode ${await page.textContent('#mode')}`);
+    // From one mode to another goes through Position.
+    if (await enabled('#btn-force-mode') || !(await enabled('#btn-position-mode'))) throw new Error('while hand guiding, Force should be disabled and Position enabled');
     await shot('force-hand-guide');
     await press('#btn-position-mode');
     await stateIs('enabled');
