@@ -115,9 +115,10 @@ const DEFAULT: &[(&str, &str)] = &[("MODARM_COLLISION_THRESHOLD_NM", "15")];
 
 #[test]
 fn free_moves_never_trip_and_their_estimate_stays_well_under_the_default_thresholds() {
-    // Joint 2's estimate still spikes now and then on this loaded VM (its
-    // servo's limit cycle near full stretch, open in the master issue), so
-    // the stop is off here and what is held is the estimate's bulk: its p99
+    // Joint 2's estimate still peaks now and then on this loaded VM
+    // (drive-sim's sample instants drift against the bus cycles under load,
+    // which reads as acceleration; see master-pc's collision module), so the
+    // stop is off here and what is held is the estimate's bulk: its p99
     // under 3/4 of the default thresholds. The max is printed.
     let sys = System::start(20);
     let (mut link, welcome) = enabled_operator(&sys, 500.0);

@@ -13,6 +13,7 @@ use serde_json::{json, Value};
 
 use crate::cartesian::{LineMotion, LinePlan};
 use crate::collision::{CollisionDetector, Verdict};
+use crate::force_mode::{ForceSnapshot, ModeRequest, Modes};
 use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
 use crate::program::{ProgramPlan, ProgramRun, ProgramStatus, Resume, ResumeLine};
@@ -129,6 +130,8 @@ pub enum ControlOp {
     PauseProgram,
     /// Go on with the paused program (a line replanned off the cycle).
     ResumeProgram(Box<Resume>),
+    /// Hand guiding, force control or back to position control (checked).
+    SetMode(ModeRequest),
 }
 
 /// How the controller answered a command.
@@ -173,6 +176,8 @@ pub struct Snapshot {
     pub hold: [f64; MAX_JOINTS],
     /// The program running, paused or run last.
     pub program: Option<ProgramStatus>,
+    /// The control mode and the estimated flange wrench.
+    pub force: ForceSnapshot,
 }
 
 /// A running motion other than a joint move.
@@ -224,6 +229,8 @@ pub struct Controller {
     /// The program running or paused, or the last one with how it ended
     /// (kept for telemetry until the next `run_program`).
     program: Option<ProgramRun>,
+    /// The flange wrench estimate and hand guiding or force control.
+    modes: Modes,
 }
 
 impl Controller {
@@ -258,6 +265,7 @@ impl Controller {
                 ..Default::default()
             },
             program: None,
+            modes: Modes::new(),
         }
     }
 
@@ -311,6 +319,7 @@ impl Controller {
                 self.feedback = None;
                 self.bus_cycle = None;
                 self.collision.reset();
+                self.modes.forget();
                 self.exceptions = 0;
                 self.supervisor.link_down();
             }
@@ -337,7 +346,19 @@ impl Controller {
                     dt * f64::from(steps.min(OBSERVER_GAP_CYCLES)),
                 )
             };
+            self.modes.estimate(
+                &self.assembly,
+                &self.measured.q,
+                self.collision.tau_ext(),
+                self.collision.steady(),
+                dt,
+            );
             let position_mode = self.supervisor.cyclic();
+            // In hand guiding and force control the external torque is the
+            // guiding hand or the regulated contact: the modes' force
+            // ceilings and speed caps stand in for the collision stop there.
+            let guided = self.modes.is_active();
+            let hit = hit.filter(|v| !(guided && matches!(v, Verdict::Collision(_))));
             match hit.filter(|_| position_mode) {
                 Some(Verdict::Collision(c)) => {
                     self.supervisor.protective_stop(Cause::Collision {
@@ -364,6 +385,7 @@ impl Controller {
             // Until the drives follow setpoints, the target is where the arm
             // is, so that switching to cyclic position mode moves nothing.
             self.cartesian = None;
+            self.modes.end();
             self.planner.hold_at(&self.measured.q[..n]);
             self.setpoint.q = self.measured.q;
             self.setpoint.dq = [0.0; MAX_JOINTS];
@@ -393,6 +415,18 @@ impl Controller {
     /// Advances the running motion by one cycle. No allocation.
     fn step_motion(&mut self, dt: f64) {
         let n = self.dof;
+        if self.modes.is_active() {
+            if let Err(end) = self.modes.step(&self.assembly, dt, &mut self.setpoint) {
+                self.modes.end();
+                self.planner.hold_at(&self.setpoint.q[..n]);
+                if end.is_stop() {
+                    self.supervisor.protective_stop(Cause::ModeEnded(end));
+                } else {
+                    self.supervisor.mode_ended(Cause::ModeEnded(end));
+                }
+            }
+            return;
+        }
         match &mut self.cartesian {
             None => {
                 if let Some(f) = self.planner.step(dt, &mut self.setpoint) {
@@ -605,6 +639,10 @@ impl Controller {
                 if let Some(p) = &mut self.program {
                     p.finish(crate::program::ProgramEnd::Stop);
                 }
+                if self.modes.is_active() {
+                    self.end_mode(Cause::Command(Op::Stop));
+                    return done(self);
+                }
                 match &mut self.cartesian {
                     Some(Cartesian::Line(m)) => m.stop(),
                     Some(Cartesian::Jog(m)) => m.stop(),
@@ -616,10 +654,10 @@ impl Controller {
                 done(self)
             }
             ControlOp::SetPayload(p) => {
-                if self.planner.is_moving() || self.cartesian.is_some() {
+                if self.planner.is_moving() || self.cartesian.is_some() || self.modes.is_active() {
                     return Err(ErrorBody::new(
                         ErrorCode::Busy,
-                        "a motion is running; set the payload while the arm stands (wait or send stop)",
+                        "a motion or mode is running; set the payload while the arm stands in position mode (wait or send stop)",
                     ));
                 }
                 self.collision.set_payload(p);
@@ -644,7 +682,65 @@ impl Controller {
             ControlOp::RunProgram(plan) => self.run_program(plan),
             ControlOp::PauseProgram => self.pause_program(),
             ControlOp::ResumeProgram(r) => self.resume_program(*r),
+            ControlOp::SetMode(m) => self.set_mode(m),
         }
+    }
+
+    /// Ends hand guiding or force control where the setpoint is; the arm holds, enabled.
+    fn end_mode(&mut self, cause: Cause) {
+        self.modes.end();
+        self.setpoint.dq = [0.0; MAX_JOINTS];
+        self.planner.hold_at(&self.setpoint.q[..self.dof]);
+        self.supervisor.mode_ended(cause);
+    }
+
+    fn set_mode(&mut self, m: ModeRequest) -> Result<Reply, ErrorBody> {
+        let reply = |s: &Self| {
+            Ok(Reply::Done(json!({
+                "mode": m.mode(),
+                "state": state_name(s.state()),
+                "params": m.params_json(),
+            })))
+        };
+        if m == ModeRequest::Position {
+            if self.modes.is_active() {
+                self.end_mode(Cause::Command(Op::SetMode));
+            } else {
+                // Position control is what runs outside the modes: nothing to
+                // change, but say so where it cannot hold.
+                match self.state() {
+                    OperatorState::Enabled | OperatorState::Moving => {}
+                    _ => self.supervisor.may_move()?,
+                }
+            }
+            return reply(self);
+        }
+        if self.modes.is_active() {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                format!(
+                    "the arm is in {}; send set_mode {{\"mode\":\"position\"}} first, then the new mode",
+                    state_name(self.state())
+                ),
+            ));
+        }
+        self.supervisor.may_move()?;
+        if self.planner.is_moving() || self.cartesian.is_some() {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                "a motion is running; wait for it to finish or send stop",
+            ));
+        }
+        // The mode starts where the arm is held, at rest.
+        let n = self.dof;
+        self.setpoint.q[..n].copy_from_slice(self.planner.hold());
+        self.setpoint.dq = [0.0; MAX_JOINTS];
+        self.modes.begin(&self.assembly, &m, &self.setpoint);
+        self.supervisor.begin_mode(match m {
+            ModeRequest::HandGuide(_) => OperatorState::HandGuiding,
+            _ => OperatorState::ForceControl,
+        });
+        reply(self)
     }
 
     fn start_line(&mut self, plan: LinePlan) -> Result<Reply, ErrorBody> {
@@ -727,6 +823,7 @@ impl Controller {
                 h
             },
             program: self.program.as_ref().map(ProgramRun::status),
+            force: self.modes.snapshot(),
         }
     }
 }
@@ -1021,5 +1118,90 @@ mod tests {
         assert_eq!(sp.mode, 0);
         assert!(!sp.command.has(CommandWord::ENABLE));
         assert!(c.snapshot().link_up);
+    }
+
+    #[test]
+    fn set_mode_runs_from_enabled_only_and_stop_ends_it_holding() {
+        use crate::force_mode::parse;
+        use proto::hmi::{ControlMode, SetMode};
+        let q = [0.0, -0.305_67, 0.632_32, 0.0, 2.814_95, 0.0];
+        let mode = |m: ControlMode| {
+            ControlOp::SetMode(
+                parse(&SetMode {
+                    mode: m,
+                    params: Value::Null,
+                })
+                .unwrap(),
+            )
+        };
+        // Disabled: not_enabled, nothing changes.
+        let mut c = controller();
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, &q)),
+            DT,
+        );
+        let e = c.command(mode(ControlMode::HandGuide)).unwrap_err();
+        assert_eq!(e.code, ErrorCode::NotEnabled);
+        let mut c = enabled_at(&q);
+        let Reply::Done(v) = c.command(mode(ControlMode::HandGuide)).unwrap() else {
+            panic!()
+        };
+        assert_eq!(v["mode"], "hand_guide");
+        assert_eq!(v["params"]["virtual_mass_kg"], 10.0);
+        assert_eq!(c.state(), OperatorState::HandGuiding);
+        assert_eq!(c.snapshot().force.mode, ControlMode::HandGuide);
+        // Busy for another mode and for motion; the arm stands unpushed.
+        assert_eq!(
+            c.command(mode(ControlMode::Force)).unwrap_err().code,
+            ErrorCode::Busy
+        );
+        assert_eq!(
+            c.command(ControlOp::Home).unwrap_err().code,
+            ErrorCode::Busy
+        );
+        for _ in 0..50 {
+            let sp = *c.setpoints();
+            c.update(
+                LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &q)),
+                DT,
+            );
+        }
+        assert_eq!(c.state(), OperatorState::HandGuiding);
+        for j in 0..6 {
+            assert!((proto::modbus::from_micro(c.setpoints().target[j]) - q[j]).abs() < 1e-5);
+        }
+        c.command(ControlOp::Stop).unwrap();
+        assert_eq!(c.state(), OperatorState::Enabled);
+        assert_eq!(c.snapshot().force.mode, ControlMode::Position);
+        // Force mode, ended by set_mode position.
+        c.command(mode(ControlMode::Force)).unwrap();
+        assert_eq!(c.state(), OperatorState::ForceControl);
+        assert_eq!(c.snapshot().force.setpoint_n, Some(20.0));
+        let Reply::Done(v) = c.command(mode(ControlMode::Position)).unwrap() else {
+            panic!()
+        };
+        assert_eq!(v["state"], "enabled");
+        // A mode does not outlive an emergency stop.
+        c.command(mode(ControlMode::HandGuide)).unwrap();
+        c.command(ControlOp::Estop).unwrap();
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::QuickStopActive, &q)),
+            DT,
+        );
+        assert_eq!(c.state(), OperatorState::EmergencyStop);
+        assert_eq!(c.snapshot().force.mode, ControlMode::Position);
+        // While moving: busy.
+        let mut c = enabled_at(&q);
+        c.command(ControlOp::MoveJ(MoveJ {
+            target: vec![0.2, -0.3, 0.6, 0.0, 2.8, 0.0],
+            speed: None,
+        }))
+        .unwrap();
+        assert_eq!(
+            c.command(mode(ControlMode::HandGuide)).unwrap_err().code,
+            ErrorCode::Busy
+        );
     }
 }
