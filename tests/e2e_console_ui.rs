@@ -86,6 +86,7 @@ fn operator_console_in_chromium() {
         "save and load the program",
         "run the program and see it finish",
         "pause and resume the program",
+        "force panel: hand guide, then Position",
         "emergency stop (Escape) and its alarm",
         "simulator: place a table and see it",
         "plots render",
@@ -97,22 +98,6 @@ fn operator_console_in_chromium() {
             text.contains(&format!("step: {step} ok")),
             "step {step:?} did not pass:\n{text}"
         );
-    }
-    // This one needs master-pc's set_mode. While the master answers it with unknown_op (a
-    // build without the force modes), the step reports UNAVAILABLE, apart from passes and
-    // failures, and this test says so; any other outcome must pass.
-    for step in ["force panel: hand guide, then Position"] {
-        if let Some(line) = text
-            .lines()
-            .find(|l| l.starts_with(&format!("step: {step} UNAVAILABLE")))
-        {
-            println!("NOTE: {step}: master-pc does not have the operation yet ({line})");
-        } else {
-            assert!(
-                text.contains(&format!("step: {step} ok")),
-                "step {step:?} did not pass:\n{text}"
-            );
-        }
     }
     sys.stop();
 }
