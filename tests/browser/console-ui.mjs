@@ -379,7 +379,7 @@ try {
     await page.waitForSelector('#plot-force canvas', { timeout: 10000 });
     await page.waitForTimeout(500);
     await shot('plots');
-    const [download] = await Promise.all([page.waitForEvent('download', { timeout: 10000 }), page.click('#btn-plot-csv')]);
+    const [download] = await Promise.all([page.waitForEvent('download', { timeout: 30000 }), page.click('#btn-plot-csv')]);
     const csv = readFileSync(await download.path(), 'utf8').trim().split('\n');
     if (!csv[0].startsWith('time_s,j1_q_deg') || !csv[0].includes('flange_f_n') || csv.length < 10) throw new Error(`the CSV starts ${csv.slice(0, 2).join(' / ')} and has ${csv.length} lines`);
     console.log(`plots CSV: ${csv.length - 1} samples, ${csv[0].split(',').length} columns`);

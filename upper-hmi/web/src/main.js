@@ -1052,7 +1052,8 @@ function download(name, text, type) {
   document.body.append(a);
   a.click();
   a.remove();
-  setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+  // The browser reads the blob after the click, later on a loaded machine: free it a minute on.
+  setTimeout(() => URL.revokeObjectURL(a.href), 60000);
 }
 
 // ---- simulator -------------------------------------------------------------
