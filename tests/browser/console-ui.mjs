@@ -247,11 +247,15 @@ try {
   const programState = () => page.textContent('#program-state');
   /** Waits for the program state `want`, or for the master's refusal of `op`. */
   const programStateIs = async (want, op, timeout = 60000) => {
-    await page.waitForFunction(([w, o]) => document.querySelector('#program-state').textContent.trim() === w
-      || [...document.querySelectorAll('#log li')].some((li) => new RegExp(`${o} #\\d+ failed`).test(li.textContent)), [want, op], { timeout });
+    // A program that stopped (a stop, a fault, a lost link) will not get there: fail at once, saying why.
+    await page.waitForFunction(([w, o]) => {
+      const now = document.querySelector('#program-state').textContent.trim();
+      return now === w || now === 'stopped'
+        || [...document.querySelectorAll('#log li')].some((li) => new RegExp(`${o} #\\d+ failed`).test(li.textContent));
+    }, [want, op], { timeout });
     await unavailableIf(op);
     const now = (await programState()).trim();
-    if (now !== want) throw new Error(`the program is ${now}, not ${want}: ${await page.textContent('#program-status')}`);
+    if (now !== want) throw new Error(`the program is ${now}, not ${want}: ${await page.textContent('#program-status')} ${await page.textContent('#program-message')}`);
   };
   const jointsAt = (t, tol, timeout = 30000) => page.waitForFunction(([want, d]) => want.every((deg, j) => Math.abs(parseFloat(document.querySelector(`#joint-${j}`).textContent) - deg) < d), [t, tol], { timeout });
 
@@ -375,11 +379,18 @@ try {
 
   await step('plots render', async () => {
     await page.click('#tab-plots');
-    await page.waitForSelector('#plot-q canvas', { timeout: 10000 });
-    await page.waitForSelector('#plot-force canvas', { timeout: 10000 });
+    // Five charts drawn in software beside the control system: give the page time on a loaded machine.
+    for (const id of ['plot-q', 'plot-dq', 'plot-tau', 'plot-ext', 'plot-force']) {
+      await page.waitForSelector(`#${id} canvas`, { state: 'attached', timeout: 30000 })
+        .catch((e) => { throw new Error(`#${id} has no chart: ${e.message.split('\n')[0]}`); });
+    }
     await page.waitForTimeout(500);
     await shot('plots');
+    // Pause freezes the charts (and the buffer the CSV is made of); the download is of what was buffered.
+    await page.click('#btn-plot-pause');
+    if (await page.getAttribute('#btn-plot-pause', 'aria-pressed') !== 'true') throw new Error('Pause did not press');
     const [download] = await Promise.all([page.waitForEvent('download', { timeout: 30000 }), page.click('#btn-plot-csv')]);
+    await page.click('#btn-plot-pause');
     const csv = readFileSync(await download.path(), 'utf8').trim().split('\n');
     if (!csv[0].startsWith('time_s,j1_q_deg') || !csv[0].includes('flange_f_n') || csv.length < 10) throw new Error(`the CSV starts ${csv.slice(0, 2).join(' / ')} and has ${csv.length} lines`);
     console.log(`plots CSV: ${csv.length - 1} samples, ${csv[0].split(',').length} columns`);

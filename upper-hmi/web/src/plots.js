@@ -4,6 +4,8 @@
 import uPlot from 'uplot';
 
 const WINDOW_S = 20;
+/** Least time between two redraws of the charts, ms. */
+const REDRAW_MS = 200;
 const DEG = 180 / Math.PI;
 const GREYS = ['#000000', '#555555', '#888888', '#222222', '#666666', '#999999', '#333333', '#777777'];
 const DASH = [[], [], [], [6, 3], [6, 3], [6, 3], [2, 2], [2, 2]];
@@ -114,8 +116,9 @@ export class Plots {
   draw(force) {
     if (!this.visible || !this.plots) return;
     const now = performance.now();
-    // Ten redraws a second is live enough and keeps a software-rendered browser light.
-    if (!force && now - this.lastDraw < 100) return;
+    // Five redraws a second is live enough for a 20 s window (a pixel is about 35 ms) and keeps
+    // five charts light in a software-rendered browser beside the control system.
+    if (!force && now - this.lastDraw < REDRAW_MS) return;
     this.lastDraw = now;
     const t0 = this.time.length ? this.time[this.time.length - 1] : 0;
     const x = this.time.map((t) => t - t0);
