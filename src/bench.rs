@@ -167,7 +167,7 @@ fn kinematics_rows(quick: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
     );
     for name in ["paper-6dof", "ref-7dof"] {
         let arm = Assembly::builtin(name)?;
-        let count = if quick { 200 } else { 5000 };
+        let count = if quick { 200 } else { 10_000 };
         let seed: Vec<f64> = arm
             .joints()
             .iter()
@@ -203,18 +203,21 @@ fn kinematics_rows(quick: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
                 }
             }
         }
+        let mean = times.iter().sum::<f64>() / count as f64;
         let t = sorted(times);
         row(
             rows,
             "kinematics",
-            format!("numerical IK {name}, {count} random reachable poses"),
             format!(
-                "success {:.2} %, median {:.1} µs, p99 {:.0} µs (wall)",
+                "numerical IK {name}, {count} random reachable poses from mid-range, at 1e-6 m / 1e-6 rad"
+            ),
+            format!(
+                "success {:.2} %, mean {mean:.1} µs, median {:.1} µs, p99 {:.0} µs (wall)",
                 100.0 * ok as f64 / count as f64,
                 pct(&t, 0.5),
                 pct(&t, 0.99)
             ),
-            "≥ 99.5 % (TRAC-IK), ≤ 0.3 ms",
+            "≥ 99.9 %, mean ≤ 50 µs (TRAC-IK 99.6–99.95 % at 0.26–0.43 ms)",
         );
     }
     Ok(())
@@ -602,7 +605,7 @@ async fn system_rows(
         "move_j sent → first RPDO1 whose target moved a count, incl. the jerk-limited start",
         lat,
         reps,
-        "≤ 2 cycles + profile start",
+        "≤ 2 cycles (4 ms) p99 to the first RPDO carrying the motion",
     );
 
     // A request → the first RPDO1 that carries it, without a motion profile in
@@ -629,7 +632,7 @@ async fn system_rows(
         "enable sent → first RPDO1 with the new controlword",
         lat,
         reps,
-        "≤ 2 cycles (4 ms)",
+        "≤ 2 cycles (4 ms) p99",
     );
 
     // estop → every drive in quick stop active (statusword xxxx xxxx x00x 0111).
@@ -670,7 +673,7 @@ async fn system_rows(
         "estop sent → every drive reports quick stop active",
         lat,
         reps,
-        "≤ 3 cycles (6 ms)",
+        "≤ 2 cycles (4 ms) p99",
     );
     collision_rows(reps, &stack, &c, &seen, rows).await?;
     fan_out_rows(quick, &stack, &c, &seen, rows).await?;
