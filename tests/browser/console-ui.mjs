@@ -17,6 +17,8 @@ import { createInterface } from 'node:readline';
 const [shotDir] = process.argv.slice(2);
 if (shotDir) mkdirSync(shotDir, { recursive: true });
 const DEG = Math.PI / 180;
+/** Waits for a navigation: the URL is enough (the next check waits for what the page shows), and a loaded VM is slow. */
+const NAVIGATION = { timeout: 60000, waitUntil: 'commit' };
 
 const context = await chromium.launchPersistentContext(mkdtempSync(join(tmpdir(), 'modarm-chromium-')), {
   executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
@@ -88,8 +90,8 @@ const logHas = (re, timeout = 10000, p = page) => p.waitForFunction(
   (src) => [...document.querySelectorAll('#log li')].some((li) => new RegExp(src).test(li.textContent)), re, { timeout });
 
 async function login(p, user, password) {
-  await p.goto(`${url}/`);
-  await p.waitForURL(/\/login/, { timeout: 15000 });
+  await p.goto(`${url}/`, NAVIGATION);
+  await p.waitForURL(/\/login/, NAVIGATION);
   await p.fill('#login-user', user);
   await p.fill('#login-password', password);
   await p.click('#btn-login');
@@ -108,8 +110,8 @@ try {
 
   await step('log in', async () => {
     await login(page, 'admin', adminPassword);
-    await page.waitForURL((u) => !/\/login/.test(u.pathname), { timeout: 15000 });
-    await page.waitForFunction(() => /admin/.test(document.querySelector('#user')?.textContent ?? ''), null, { timeout: 15000 });
+    await page.waitForURL((u) => !/\/login/.test(u.pathname), NAVIGATION);
+    await page.waitForFunction(() => /admin/.test(document.querySelector('#user')?.textContent ?? ''), null, { timeout: 60000 });
     await stateIs('disabled', 30000);
   }, true);
 
@@ -433,11 +435,11 @@ try {
     await shot('users');
     // A second browser would cost another Chromium start on this machine: log out and in instead.
     await page.click('#btn-logout');
-    await page.waitForURL(/\/login/, { timeout: 10000 });
+    await page.waitForURL(/\/login/, NAVIGATION);
     await page.fill('#login-user', 'e2e-viewer');
     await page.fill('#login-password', 'viewer-pass-1');
     await page.click('#btn-login');
-    await page.waitForURL((u) => !/\/login/.test(u.pathname), { timeout: 15000 });
+    await page.waitForURL((u) => !/\/login/.test(u.pathname), NAVIGATION);
     await page.waitForFunction(() => /viewer/.test(document.querySelector('#user')?.textContent ?? ''), null, { timeout: 15000 });
     await page.waitForFunction(() => document.querySelector('#telemetry-seq')?.textContent.startsWith('#'), null, { timeout: 15000 });
     // A viewer sees the program and force controls, all of them disabled.
