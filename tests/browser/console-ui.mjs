@@ -254,7 +254,7 @@ try {
       const now = document.querySelector('#program-state').textContent.trim();
       return now === w || now === 'stopped'
         || [...document.querySelectorAll('#log li')].some((li) => new RegExp(`${o} #\\d+ failed`).test(li.textContent));
-    }, [want, op], { timeout });
+    }, [want, op], { timeout, polling: 100 });
     await unavailableIf(op);
     const now = (await programState()).trim();
     if (now !== want) throw new Error(`the program is ${now}, not ${want}: ${await page.textContent('#program-status')} ${await page.textContent('#program-message')}`);
@@ -275,10 +275,11 @@ try {
     }
     await page.click('#btn-program-run');
     // While it runs: the progress names the waypoint, its row is highlighted, Run is off and Pause on.
+    // Polled on a timer, not on frames: a starved browser draws few, and the run lasts seconds.
     await page.waitForFunction(() => document.querySelector('#program-state').textContent.trim() === 'running'
       && document.querySelector('#waypoints tr.current') && !document.querySelector('#btn-program-pause').disabled
       && document.querySelector('#btn-program-run').disabled
-      || /failed/.test(document.querySelector('#program-status').textContent + [...document.querySelectorAll('#log li')].slice(0, 3).map((li) => li.textContent).join(' ')), null, { timeout: 20000 });
+      || /failed/.test(document.querySelector('#program-status').textContent + [...document.querySelectorAll('#log li')].slice(0, 3).map((li) => li.textContent).join(' ')), null, { timeout: 20000, polling: 100 });
     await unavailableIf('run_program');
     const status = await page.textContent('#program-status');
     if (/not run/.test(status)) throw new Error(`run_program: ${status}`);
