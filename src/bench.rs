@@ -223,6 +223,41 @@ fn kinematics_rows(quick: bool, rows: &mut Vec<Row>) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The p50 and p99 bucket bounds (s) of a Prometheus histogram between two
+/// scrapes, and the count of observations in between.
+fn bucket_quantiles(a: &str, b: &str, name: &str) -> Option<(f64, f64, f64)> {
+    let prefix = format!("{name}_bucket{{le=\"");
+    let buckets = |text: &str| -> Vec<(f64, f64)> {
+        text.lines()
+            .filter_map(|l| {
+                let rest = l.strip_prefix(&prefix)?;
+                let (le, v) = rest.split_once("\"}")?;
+                let le = if le == "+Inf" {
+                    f64::INFINITY
+                } else {
+                    le.parse().ok()?
+                };
+                Some((le, v.trim().parse().ok()?))
+            })
+            .collect()
+    };
+    let (a, b) = (buckets(a), buckets(b));
+    if a.len() != b.len() || b.is_empty() {
+        return None;
+    }
+    let d: Vec<(f64, f64)> = a
+        .iter()
+        .zip(&b)
+        .map(|((le, x), (_, y))| (*le, y - x))
+        .collect();
+    let total = d.last()?.1;
+    if total <= 0.0 {
+        return None;
+    }
+    let q = |f: f64| d.iter().find(|(_, c)| *c >= f * total).map(|(le, _)| *le);
+    Some((q(0.5)?, q(0.99)?, total))
+}
+
 /// One value from a Prometheus text exposition.
 fn metric(text: &str, name: &str) -> Option<f64> {
     text.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
@@ -545,6 +580,18 @@ async fn system_rows(
         format!("{:.0}", d(&p0, &p1, "modarm_master_deadline_misses_total")),
         "0",
     );
+
+    // The master's own FC23 transactions while moving, from its histogram.
+    if let Some((p50, p99, n)) = bucket_quantiles(&p0, &p1, "modarm_master_modbus_latency_seconds")
+    {
+        row(
+            rows,
+            "Modbus",
+            format!("master-pc's FC23 round trip while moving ({n:.0} transactions, histogram bucket bounds)"),
+            format!("p50 ≤ {:.0} µs, p99 ≤ {:.0} µs", p50 * 1e6, p99 * 1e6),
+            "≤ 1 ms (fits the 2 ms cycle)",
+        );
+    }
 
     // Modbus round trips from an independent client (tokio-modbus), reading
     // the mirrored feedback block as FC23's read half does.
@@ -1112,4 +1159,23 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         eprintln!("bench: wrote {}", a.write);
     }
     system
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bucket_quantiles_read_the_difference_of_two_scrapes() {
+        let h = |a: u32, b: u32, c: u32| {
+            format!(
+                "x_bucket{{le=\"0.0001\"}} {a}\nx_bucket{{le=\"0.001\"}} {b}\nx_bucket{{le=\"+Inf\"}} {c}\n"
+            )
+        };
+        // 100 new observations: 60 under 100 µs, 39 under 1 ms, 1 beyond.
+        let (p50, p99, n) = bucket_quantiles(&h(5, 10, 10), &h(65, 109, 110), "x").unwrap();
+        assert_eq!((p50, p99, n), (0.0001, 0.001, 100.0));
+        assert_eq!(bucket_quantiles(&h(5, 10, 10), &h(5, 10, 10), "x"), None);
+        assert_eq!(bucket_quantiles("", &h(1, 1, 1), "x"), None);
+    }
 }
