@@ -79,6 +79,11 @@ pub struct Config {
     /// position mode is a protective stop.
     #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM", default_value = "15")]
     pub collision_threshold_nm: ThresholdSetting,
+    /// Offer `set_mode hand_guide` (`true` or `false`). Off by default: on a
+    /// host that stalls, its force estimate can drift after a push and the
+    /// arm then follows a force nobody applies (open in the master issue).
+    #[arg(long, env = "MODARM_HAND_GUIDE", default_value_t = false, action = clap::ArgAction::Set)]
+    pub hand_guide: bool,
 }
 
 impl Config {
@@ -96,6 +101,7 @@ impl Config {
             collision_threshold_nm: ThresholdSetting::Largest(
                 crate::collision::DEFAULT_THRESHOLD_NM,
             ),
+            hand_guide: true,
         }
     }
 }
@@ -299,6 +305,7 @@ impl MasterPc {
             operator: Mutex::new(None),
             enable_timeout: Duration::from_millis(self.config.enable_timeout_ms),
             default_rate_hz: self.config.telemetry_hz,
+            hand_guide: self.config.hand_guide,
         });
         let (done_tx, mut done_rx) = mpsc::channel::<()>(1);
         let accept = tokio::spawn(server::accept_loop(

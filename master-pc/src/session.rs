@@ -62,6 +62,8 @@ pub struct Shared {
     pub enable_timeout: Duration,
     /// Telemetry rate until a client subscribes, Hz.
     pub default_rate_hz: f64,
+    /// Whether `set_mode hand_guide` is offered.
+    pub hand_guide: bool,
 }
 
 /// Whether two tokens are equal, in time independent of where they differ.
@@ -562,6 +564,14 @@ impl Ctx {
                     finish(&shared, &out, &ident, id, r).await;
                 });
                 return None;
+            }
+            Command::SetMode(m)
+                if m.mode == proto::hmi::ControlMode::HandGuide && !self.shared.hand_guide =>
+            {
+                return Some(Err(ErrorBody::new(
+                    ErrorCode::Unavailable,
+                    "hand guiding is off in this master-pc: its force estimate can drift after a stall of the host and move the arm unasked (open in the master issue); start master-pc with --hand-guide true or MODARM_HAND_GUIDE=true to try it",
+                )))
             }
             Command::SetMode(m) => match crate::force_mode::parse(&m) {
                 Ok(m) => ControlOp::SetMode(m),
