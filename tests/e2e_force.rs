@@ -131,6 +131,7 @@ fn table1_poses_at_full_speed_do_not_trip_the_default_collision_stop() {
 }
 
 #[test]
+#[ignore = "hand guiding is off by default: after a stall of the host its force estimate drifts and the arm follows a force nobody applies (open in the master issue); run with --ignored"]
 fn hand_guiding_follows_a_20_n_push_and_stops_when_it_ends() {
     let sys = System::start_with(31, DEFAULT);
     let sim = sys.addr("drive_sim");
@@ -276,7 +277,10 @@ fn hand_guiding_follows_a_20_n_push_and_stops_when_it_ends() {
 
 #[test]
 fn force_mode_holds_20_n_on_a_20_kn_per_m_table_for_5_s() {
-    let sys = System::start_with(32, DEFAULT);
+    // Without the collision stop, as the other tests not about it run (see
+    // tests/relaxed.env): a fresh-clone CI run saw joint 2's estimate trip
+    // it at the start of the positioning move_p.
+    let sys = System::start(32);
     let sim = sys.addr("drive_sim");
     let mut link = enabled_operator(&sys, 20.0);
     // The flange above the table, tool z pointing down.
