@@ -434,9 +434,11 @@ fn modes_end_on_set_mode_position_on_estop_and_refuse_while_moving_or_disabled()
     let r = link.request(5, "set_mode", json!({"mode":"force"}));
     assert_eq!(r["error"]["code"], "busy", "{r}");
     link.wait_telemetry(Duration::from_secs(30), |t| t["state"] == "enabled");
-    let r = link.request(6, "set_mode", json!({"mode":"hand_guide"}));
-    assert_eq!(r["result"]["state"], "hand_guiding", "{r}");
-    let r = link.request(7, "set_mode", json!({"mode":"force"}));
+    // Force mode (hand guiding, off by default, can end itself on this VM;
+    // see the ignored test above): another mode while one runs is busy.
+    let r = link.request(6, "set_mode", json!({"mode":"force"}));
+    assert_eq!(r["result"]["state"], "force_control", "{r}");
+    let r = link.request(7, "set_mode", json!({"mode":"hand_guide"}));
     assert_eq!(r["error"]["code"], "busy", "{r}");
     let r = link.request(8, "set_mode", json!({"mode":"position"}));
     assert_eq!(r["result"]["mode"], "position", "{r}");
