@@ -8,7 +8,7 @@ mod support;
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
-use support::{Link, System};
+use support::{enabled_operator, http_get_json, http_post_json, Link, System};
 
 /// The collision stop at its default (the other end-to-end tests run without it).
 const DEFAULT: &[(&str, &str)] = &[("MODARM_COLLISION_THRESHOLD_NM", "15")];
@@ -16,38 +16,6 @@ const DEFAULT: &[(&str, &str)] = &[("MODARM_COLLISION_THRESHOLD_NM", "15")];
 /// The flange at (0.5, 0, 0.2) m with the tool pointing down, well away from
 /// singularities (the IK solution `move_p` finds for that pose).
 const GUIDE_POSE: [f64; 6] = [0.0, -0.305_67, 0.632_32, 0.0, 2.814_95, 0.0];
-
-fn http_get_json(url: &str) -> Value {
-    let body = ureq::get(url)
-        .call()
-        .unwrap_or_else(|e| panic!("GET {url}: {e}"))
-        .body_mut()
-        .read_to_string()
-        .expect("a text body");
-    serde_json::from_str(&body).unwrap_or_else(|e| panic!("GET {url}: {e}: {body}"))
-}
-
-fn http_post_json(url: &str, body: &Value) -> Value {
-    let text = ureq::post(url)
-        .header("Content-Type", "application/json")
-        .send(body.to_string())
-        .unwrap_or_else(|e| panic!("POST {url} {body}: {e}"))
-        .body_mut()
-        .read_to_string()
-        .expect("a text body");
-    serde_json::from_str(&text).unwrap_or(Value::Null)
-}
-
-/// An operator link, subscribed at `rate_hz`, with the drives enabled.
-fn enabled_operator(sys: &System, rate_hz: f64) -> Link {
-    let (mut link, _) = Link::operator(&sys.addr("master"));
-    let r = link.request(1, "subscribe", json!({ "rate_hz": rate_hz }));
-    assert_eq!(r["ok"], true, "{r}");
-    let r = link.request(2, "enable", json!({}));
-    assert_eq!(r["ok"], true, "{r}");
-    link.wait_telemetry(Duration::from_secs(20), |t| t["state"] == "enabled");
-    link
-}
 
 /// Runs a move request and waits for the arm to stand enabled again.
 fn move_to(link: &mut Link, id: u64, op: &str, args: Value) {
@@ -75,7 +43,7 @@ fn norm(v: &[f64]) -> f64 {
 #[test]
 fn table1_poses_at_full_speed_do_not_trip_the_default_collision_stop() {
     let sys = System::start_with(30, DEFAULT);
-    let mut link = enabled_operator(&sys, 500.0);
+    let (mut link, _) = enabled_operator(&sys, 500.0);
     use std::f64::consts::{FRAC_PI_2, PI};
     let poses = [
         [0.0, -FRAC_PI_2, FRAC_PI_2, 0.0, 0.0, 0.0],
@@ -135,7 +103,7 @@ fn table1_poses_at_full_speed_do_not_trip_the_default_collision_stop() {
 fn hand_guiding_follows_a_20_n_push_and_stops_when_it_ends() {
     let sys = System::start_with(31, DEFAULT);
     let sim = sys.addr("drive_sim");
-    let mut link = enabled_operator(&sys, 200.0);
+    let (mut link, _) = enabled_operator(&sys, 200.0);
     move_to(
         &mut link,
         10,
@@ -282,7 +250,7 @@ fn force_mode_holds_20_n_on_a_20_kn_per_m_table_for_5_s() {
     // it at the start of the positioning move_p.
     let sys = System::start(32);
     let sim = sys.addr("drive_sim");
-    let mut link = enabled_operator(&sys, 20.0);
+    let (mut link, _) = enabled_operator(&sys, 20.0);
     // The flange above the table, tool z pointing down.
     move_to(
         &mut link,

@@ -9,7 +9,7 @@ mod support;
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
-use support::{joints, Link, System};
+use support::{enabled_operator, http_get_json, http_post_json, joints, Link, System};
 
 /// The collision thresholds master-pc uses by default: 15 N·m on the
 /// largest module, the others by the square root of their rated torque's
@@ -45,38 +45,6 @@ fn tau_ext(t: &Value) -> Vec<f64> {
 
 fn master_cycle(t: &Value) -> u64 {
     t["bus"]["master_cycles"].as_u64().unwrap_or(0)
-}
-
-fn http_get_json(url: &str) -> Value {
-    let body = ureq::get(url)
-        .call()
-        .unwrap_or_else(|e| panic!("GET {url}: {e}"))
-        .body_mut()
-        .read_to_string()
-        .expect("a text body");
-    serde_json::from_str(&body).unwrap_or_else(|e| panic!("GET {url}: {e}: {body}"))
-}
-
-fn http_post_json(url: &str, body: &Value) -> Value {
-    let text = ureq::post(url)
-        .header("Content-Type", "application/json")
-        .send(body.to_string())
-        .unwrap_or_else(|e| panic!("POST {url} {body}: {e}"))
-        .body_mut()
-        .read_to_string()
-        .expect("a text body");
-    serde_json::from_str(&text).unwrap_or(Value::Null)
-}
-
-/// An operator link, subscribed at `rate_hz`, with the drives enabled.
-fn enabled_operator(sys: &System, rate_hz: f64) -> (Link, Value) {
-    let (mut link, welcome) = Link::operator(&sys.addr("master"));
-    let r = link.request(1, "subscribe", json!({ "rate_hz": rate_hz }));
-    assert_eq!(r["ok"], true, "{r}");
-    let r = link.request(2, "enable", json!({}));
-    assert_eq!(r["ok"], true, "{r}");
-    link.wait_telemetry(Duration::from_secs(20), |t| t["state"] == "enabled");
-    (link, welcome)
 }
 
 /// Runs `move_j` to `target` and collects every telemetry message until the

@@ -8,7 +8,7 @@ mod support;
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
-use support::{joints, Link, System};
+use support::{enabled_operator, joints, Link, System};
 
 /// A regular arm pose the IK seeds from (the scenarios' first move_j).
 const SEED: [f64; 6] = [0.1, -1.2, 1.0, 0.2, 0.5, -0.1];
@@ -16,17 +16,6 @@ const PI: f64 = std::f64::consts::PI;
 
 fn down(x: f64, y: f64, z: f64) -> Value {
     json!({ "position": [x, y, z], "rpy": [0.0, PI, 0.0] })
-}
-
-/// An operator link, subscribed at `rate_hz`, with the drives enabled.
-fn enabled_operator(sys: &System, rate_hz: f64) -> Link {
-    let (mut link, _) = Link::operator(&sys.addr("master"));
-    let r = link.request(1, "subscribe", json!({ "rate_hz": rate_hz }));
-    assert_eq!(r["ok"], true, "{r}");
-    let r = link.request(2, "enable", json!({}));
-    assert_eq!(r["ok"], true, "{r}");
-    link.wait_telemetry(Duration::from_secs(30), |t| t["state"] == "enabled");
-    link
 }
 
 /// The joints of the flange pointing down at (0.4, 0.1, 0.3), nearest [`SEED`], from master-pc's `ik`.
@@ -126,7 +115,7 @@ fn watch(link: &mut Link, secs: f64) -> Vec<Value> {
 #[test]
 fn a_program_reaches_its_waypoints_in_order_pauses_on_its_path_and_resumes() {
     let sys = System::start(30);
-    let mut link = enabled_operator(&sys, 100.0);
+    let (mut link, _) = enabled_operator(&sys, 100.0);
     let q_a = joints_at_a(&mut link);
     let (a, b, c) = ([0.4, 0.1, 0.3], [0.4, 0.0, 0.3], [0.35, -0.1, 0.25]);
 
@@ -270,7 +259,7 @@ fn a_program_reaches_its_waypoints_in_order_pauses_on_its_path_and_resumes() {
 #[test]
 fn stop_ends_a_program_for_good_and_observers_and_repeats_do_not_run_one() {
     let sys = System::start(31);
-    let mut link = enabled_operator(&sys, 100.0);
+    let (mut link, _) = enabled_operator(&sys, 100.0);
     let q_a = joints_at_a(&mut link);
 
     let r = link.request(20, "run_program", three(&q_a));

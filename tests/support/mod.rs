@@ -374,3 +374,37 @@ pub fn mbpoll_input(modbus: &str, start: u16, count: u16) -> Result<Vec<u16>, St
     }
     Ok(values)
 }
+
+/// GET `url` as JSON; panics with the URL on any failure.
+pub fn http_get_json(url: &str) -> Value {
+    let body = ureq::get(url)
+        .call()
+        .unwrap_or_else(|e| panic!("GET {url}: {e}"))
+        .body_mut()
+        .read_to_string()
+        .expect("a text body");
+    serde_json::from_str(&body).unwrap_or_else(|e| panic!("GET {url}: {e}: {body}"))
+}
+
+/// POST `body` to `url`; the reply as JSON (null when it is not JSON).
+pub fn http_post_json(url: &str, body: &Value) -> Value {
+    let text = ureq::post(url)
+        .header("Content-Type", "application/json")
+        .send(body.to_string())
+        .unwrap_or_else(|e| panic!("POST {url} {body}: {e}"))
+        .body_mut()
+        .read_to_string()
+        .expect("a text body");
+    serde_json::from_str(&text).unwrap_or(Value::Null)
+}
+
+/// An operator link, subscribed at `rate_hz`, with the drives enabled; and its welcome.
+pub fn enabled_operator(sys: &System, rate_hz: f64) -> (Link, Value) {
+    let (mut link, welcome) = Link::operator(&sys.addr("master"));
+    let r = link.request(1, "subscribe", json!({ "rate_hz": rate_hz }));
+    assert_eq!(r["ok"], true, "{r}");
+    let r = link.request(2, "enable", json!({}));
+    assert_eq!(r["ok"], true, "{r}");
+    link.wait_telemetry(Duration::from_secs(30), |t| t["state"] == "enabled");
+    (link, welcome)
+}
