@@ -509,16 +509,25 @@ impl Controller {
         None
     }
 
-    fn run_program(&mut self, plan: Box<ProgramPlan>) -> Result<Reply, ErrorBody> {
-        self.supervisor.may_move()?;
-        let n = self.dof;
+    /// `busy` unless the arm is still held at `start`, where a plan made off
+    /// the cycle begins; `while_` says what was happening meanwhile.
+    fn still_at(&self, start: &[f64], while_: &str) -> Result<(), ErrorBody> {
         let hold = self.planner.hold();
-        if (0..n).any(|j| (plan.start[j] - hold[j]).abs() > 1e-9) {
+        if (0..self.dof).any(|j| (start[j] - hold[j]).abs() > 1e-9) {
             return Err(ErrorBody::new(
                 ErrorCode::Busy,
-                "the arm moved while the program was being checked; send run_program again",
+                format!("the arm moved while {while_}"),
             ));
         }
+        Ok(())
+    }
+
+    fn run_program(&mut self, plan: Box<ProgramPlan>) -> Result<Reply, ErrorBody> {
+        self.supervisor.may_move()?;
+        self.still_at(
+            &plan.start,
+            "the program was being checked; send run_program again",
+        )?;
         let duration = plan.duration() / self.planner.requested_override();
         let run = self.program.as_ref().map_or(1, |p| p.run() + 1);
         let p = ProgramRun::new(plan, run);
@@ -565,15 +574,11 @@ impl Controller {
             .ok_or_else(crate::program::no_program_paused)?;
         p.check_resume(&r)?;
         self.supervisor.may_move()?;
-        let n = self.dof;
         if let ResumeLine::Line(plan) = &r.line {
-            let hold = self.planner.hold();
-            if (0..n).any(|j| (plan.start[j] - hold[j]).abs() > 1e-9) {
-                return Err(ErrorBody::new(
-                    ErrorCode::Busy,
-                    "the arm moved while the resume was being planned; send resume_program again",
-                ));
-            }
+            self.still_at(
+                &plan.start,
+                "the resume was being planned; send resume_program again",
+            )?;
         }
         let (index, count, rest) = (p.index(), p.count(), p.rest_duration());
         if let Some(p) = &mut self.program {
@@ -743,14 +748,7 @@ impl Controller {
 
     fn start_line(&mut self, plan: LinePlan) -> Result<Reply, ErrorBody> {
         self.supervisor.may_move()?;
-        let n = self.dof;
-        let hold = self.planner.hold();
-        if (0..n).any(|j| (plan.start[j] - hold[j]).abs() > 1e-9) {
-            return Err(ErrorBody::new(
-                ErrorCode::Busy,
-                "the arm moved while the line was being checked; send move_l again",
-            ));
-        }
+        self.still_at(&plan.start, "the line was being checked; send move_l again")?;
         self.cartesian = Some(Cartesian::Line(LineMotion::new(plan)));
         self.supervisor.begin_motion(Op::MoveL);
         Ok(Reply::Done(json!({
