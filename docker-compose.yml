@@ -80,6 +80,8 @@ services:
       MODARM_MASTER_HTTP: 0.0.0.0:7101
       MODARM_MODBUS_ADDR: motion-ctrl:502
       MODARM_ASSEMBLY: ${MODARM_ASSEMBLY:-paper-6dof}
+      # motion-ctrl's watchdog; master-pc waits twice its window for an answer.
+      MODARM_WATCHDOG_CYCLES: ${MODARM_WATCHDOG_CYCLES:-3}
       RUST_LOG: ${RUST_LOG:-info}
     networks: [hmi, fieldbus]
     depends_on:

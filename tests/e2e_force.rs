@@ -99,7 +99,6 @@ fn table1_poses_at_full_speed_do_not_trip_the_default_collision_stop() {
 }
 
 #[test]
-#[ignore = "hand guiding is off by default: after a stall of the host its force estimate drifts and the arm follows a force nobody applies (open in the master issue); run with --ignored"]
 fn hand_guiding_follows_a_20_n_push_and_stops_when_it_ends() {
     let sys = System::start_with(31, DEFAULT);
     let sim = sys.addr("drive_sim");
@@ -402,8 +401,7 @@ fn modes_end_on_set_mode_position_on_estop_and_refuse_while_moving_or_disabled()
     let r = link.request(5, "set_mode", json!({"mode":"force"}));
     assert_eq!(r["error"]["code"], "busy", "{r}");
     link.wait_telemetry(Duration::from_secs(30), |t| t["state"] == "enabled");
-    // Force mode (hand guiding, off by default, can end itself on this VM;
-    // see the ignored test above): another mode while one runs is busy.
+    // Force mode running: another mode while one runs is busy.
     let r = link.request(6, "set_mode", json!({"mode":"force"}));
     assert_eq!(r["result"]["state"], "force_control", "{r}");
     let r = link.request(7, "set_mode", json!({"mode":"hand_guide"}));

@@ -231,6 +231,8 @@ pub struct Controller {
     program: Option<ProgramRun>,
     /// The flange wrench estimate and hand guiding or force control.
     modes: Modes,
+    /// The force modes' external torque estimate ([`Self::update_model_estimate`]), N·m.
+    model_tau: [f64; MAX_JOINTS],
 }
 
 impl Controller {
@@ -266,6 +268,44 @@ impl Controller {
             },
             program: None,
             modes: Modes::new(),
+            model_tau: [0.0; MAX_JOINTS],
+        }
+    }
+
+    /// Updates the external torque the model and the torque discs give, for
+    /// the force modes: `τ_ext = g(q) + C(q, q̇ₛ)·q̇ₛ − τ_sensor`, the
+    /// inverse dynamics (payload included) of the measured positions moving
+    /// at the setpoint's velocity with no acceleration, less what the discs
+    /// carry, through a first-order low pass of the observer's time
+    /// constant ([`crate::collision::FILTER_S`]) at one master period per
+    /// fresh feedback block. It has no integral and no
+    /// time base, so a stall of the host or a feedback block sampled off its
+    /// cycle cannot leave a bias in it, as it can in the momentum observer
+    /// the collision stop reads. It leaves out the arm's own acceleration:
+    /// in these modes the arm moves slowly (the admittance's damping, the
+    /// force loop's speed cap), and the hand feels the arm's inertia on top
+    /// of the virtual mass, as it would a passive arm's.
+    fn update_model_estimate(&mut self, dt: f64) {
+        let n = self.dof;
+        let zero = [0.0; MAX_JOINTS];
+        let mut id = [0.0; MAX_JOINTS];
+        self.assembly.rnea_into(
+            &self.measured.q[..n],
+            &self.setpoint.dq[..n],
+            &zero[..n],
+            &self.collision.payload(),
+            kinematics::GRAVITY,
+            &mut id[..n],
+        );
+        let share = (dt / crate::collision::FILTER_S).min(1.0);
+        for ((m, id), tau) in self
+            .model_tau
+            .iter_mut()
+            .zip(&id)
+            .zip(&self.measured.tau)
+            .take(n)
+        {
+            *m += (id - tau - *m) * share;
         }
     }
 
@@ -277,6 +317,14 @@ impl Controller {
     /// The setpoints the next transaction writes.
     pub fn setpoints(&self) -> &Setpoints {
         &self.setpoints
+    }
+
+    /// Brings the next transaction's command word up to the supervisor's
+    /// state after commands (an `estop`, `stop` or `enable` goes out in the
+    /// transaction that follows it, not one cycle later); the targets stay
+    /// those the last update computed.
+    pub fn refresh_command_word(&mut self) {
+        self.setpoints.command = self.supervisor.command_word();
     }
 
     /// Setpoints that disable the drives and hold: written once at shutdown.
@@ -346,13 +394,27 @@ impl Controller {
                     dt * f64::from(steps.min(OBSERVER_GAP_CYCLES)),
                 )
             };
-            self.modes.estimate(
-                &self.assembly,
-                &self.measured.q,
-                self.collision.tau_ext(),
-                self.collision.steady(),
-                dt,
-            );
+            // The modes read the model's estimate (`model_estimate`); the
+            // wrench shown otherwise is the observer's, which also holds
+            // through the arm's own fast motion.
+            if steps > 0 {
+                // One sample's weight per fresh block, however long the
+                // gap before it: a block after a stall counts no more.
+                self.update_model_estimate(dt);
+            }
+            if self.modes.is_active() {
+                let tau = self.model_tau;
+                self.modes
+                    .estimate(&self.assembly, &self.measured.q, &tau, steps > 0, dt);
+            } else {
+                self.modes.estimate(
+                    &self.assembly,
+                    &self.measured.q,
+                    self.collision.tau_ext(),
+                    self.collision.steady(),
+                    dt,
+                );
+            }
             let position_mode = self.supervisor.cyclic();
             // In hand guiding and force control the external torque is the
             // guiding hand or the regulated contact: the modes' force

@@ -46,12 +46,22 @@ enum Outcome {
     Lost(String),
 }
 
+/// How long master-pc waits for motion-ctrl's answer: twice motion-ctrl's
+/// watchdog window (`watchdog_cycles` periods), at least 10 periods and 20 ms.
+pub fn reply_timeout(period: Duration, watchdog_cycles: u32) -> Duration {
+    (period * watchdog_cycles.max(1) * 2)
+        .max(period * 10)
+        .max(Duration::from_millis(20))
+}
+
 /// The cycle task and everything it owns.
 pub struct CycleTask {
     /// The update step.
     pub controller: Controller,
     /// Cycle period.
     pub period: Duration,
+    /// How long a Modbus answer may take before the link counts as lost ([`reply_timeout`]).
+    pub reply_timeout: Duration,
     /// motion-ctrl's Modbus address (`host:port`).
     pub modbus: String,
     /// Counters.
@@ -143,7 +153,7 @@ impl CycleTask {
     pub async fn run(mut self, shutdown: CancellationToken) {
         let period = self.period;
         let dt = period.as_secs_f64();
-        let tx_timeout = (period * 10).max(Duration::from_millis(20));
+        let tx_timeout = self.reply_timeout;
         let mut link: Option<Context> = None;
         let mut connecting: Option<JoinHandle<Result<Context, String>>> = None;
         let mut next_attempt = Instant::now();
@@ -207,15 +217,22 @@ impl CycleTask {
                 }
             }
 
+            // Commands before the transaction, so that what they change in
+            // the command word (an estop's quick stop) goes out in it.
+            let mut commanded = false;
+            while let Ok(req) = self.commands.try_recv() {
+                let r = self.controller.command(req.op);
+                let _ = req.reply.send(r);
+                commanded = true;
+            }
+            if commanded {
+                self.controller.refresh_command_word();
+            }
+
             let outcome = match link.as_mut() {
                 Some(ctx) => Some(self.transact(ctx, tx_timeout).await),
                 None => None,
             };
-
-            while let Ok(req) = self.commands.try_recv() {
-                let r = self.controller.command(req.op);
-                let _ = req.reply.send(r);
-            }
 
             match outcome {
                 Some(Outcome::Feedback(fb)) => {
@@ -283,5 +300,21 @@ impl CycleTask {
             .duration_since(UNIX_EPOCH)
             .map_or(0.0, |d| d.as_secs_f64());
         self.snapshot.send_replace(snap);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reply_timeout_follows_the_watchdog_window_with_a_floor() {
+        let ms = Duration::from_millis;
+        // The design's 3 cycles of 2 ms: the 20 ms floor.
+        assert_eq!(reply_timeout(ms(2), 3), ms(20));
+        // A relaxed watchdog of 25 cycles: twice its 50 ms.
+        assert_eq!(reply_timeout(ms(2), 25), ms(100));
+        // A slow cycle: ten periods.
+        assert_eq!(reply_timeout(ms(10), 1), ms(100));
     }
 }

@@ -1,9 +1,10 @@
 //! The force loop's modes: hand guiding (Cartesian admittance on the flange) and force control along the tool z axis, and the flange wrench estimate both use.
 //!
 //! Pure: no tokio, no allocation in [`Modes::estimate`] and [`Modes::step`].
-//! The wrench at the flange comes from the collision observer's external
-//! joint torques (gravity, payload and the arm's own motion already taken
-//! out) through the damped pseudo-inverse of the Jacobian's transpose:
+//! The wrench at the flange comes from external joint torques (gravity,
+//! payload and the arm's own motion already taken out; while a mode runs
+//! the controller's memoryless model estimate, otherwise the collision
+//! observer's) through the damped pseudo-inverse of the Jacobian's transpose:
 //! `w = (J·Jᵀ + λ²I)⁻¹·J·τ_ext`. Each mode turns it into a flange target
 //! pose every cycle, and the per-cycle IK ([`track`]) turns the pose into
 //! joint setpoints, with the joint position limits, joint speed limits and

@@ -79,11 +79,17 @@ pub struct Config {
     /// position mode is a protective stop.
     #[arg(long, env = "MODARM_COLLISION_THRESHOLD_NM", default_value = "15")]
     pub collision_threshold_nm: ThresholdSetting,
-    /// Offer `set_mode hand_guide` (`true` or `false`). Off by default: on a
-    /// host that stalls, its force estimate can drift after a push and the
-    /// arm then follows a force nobody applies (open in the master issue).
-    #[arg(long, env = "MODARM_HAND_GUIDE", default_value_t = false, action = clap::ArgAction::Set)]
+    /// Offer `set_mode hand_guide` (`true`, the default, or `false`): a cell
+    /// where nobody may guide the arm by hand turns it off.
+    #[arg(long, env = "MODARM_HAND_GUIDE", default_value_t = true, action = clap::ArgAction::Set)]
     pub hand_guide: bool,
+    /// motion-ctrl's master watchdog in cycles (the same variable motion-ctrl
+    /// reads). master-pc waits for a Modbus answer for twice that window, at
+    /// least 20 ms and 10 cycles, before it takes the link for lost and
+    /// reconnects: by then motion-ctrl has quick-stopped the arm, and giving
+    /// up sooner would drop a link motion-ctrl still holds.
+    #[arg(long, env = "MODARM_WATCHDOG_CYCLES", default_value_t = 3)]
+    pub watchdog_cycles: u32,
 }
 
 impl Config {
@@ -102,6 +108,7 @@ impl Config {
                 crate::collision::DEFAULT_THRESHOLD_NM,
             ),
             hand_guide: true,
+            watchdog_cycles: 3,
         }
     }
 }
@@ -284,6 +291,10 @@ impl MasterPc {
             CycleTask {
                 controller,
                 period: Duration::from_micros(self.config.cycle_us),
+                reply_timeout: cycle::reply_timeout(
+                    Duration::from_micros(self.config.cycle_us),
+                    self.config.watchdog_cycles,
+                ),
                 modbus: self.config.modbus.clone(),
                 metrics: metrics.clone(),
                 commands: cmd_rx,

@@ -570,7 +570,7 @@ impl Ctx {
             {
                 return Some(Err(ErrorBody::new(
                     ErrorCode::Unavailable,
-                    "hand guiding is off in this master-pc: its force estimate can drift after a stall of the host and move the arm unasked (open in the master issue); start master-pc with --hand-guide true or MODARM_HAND_GUIDE=true to try it",
+                    "hand guiding is turned off in this master-pc (--hand-guide false or MODARM_HAND_GUIDE=false); ask the cell's integrator, or use force or position control",
                 )))
             }
             Command::SetMode(m) => match crate::force_mode::parse(&m) {

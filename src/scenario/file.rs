@@ -385,6 +385,14 @@ pub enum Step {
         #[serde(default = "kill")]
         signal: String,
     },
+    /// Stop a tier's process (SIGSTOP) for `ms` milliseconds, then let it go
+    /// on (SIGCONT): the stall a loaded host gives a service, on purpose.
+    Freeze {
+        /// Which.
+        tier: Tier,
+        /// How long, 1–10 000 ms.
+        ms: u64,
+    },
     /// Start a killed tier again with the same configuration and wait until it is healthy.
     Restart {
         /// Which.
@@ -584,6 +592,9 @@ fn check_step(step: &Step) -> anyhow::Result<()> {
         }
         Step::Kill { signal, .. } if !matches!(signal.as_str(), "KILL" | "TERM") => {
             bail!("signal must be KILL or TERM, not {signal:?}")
+        }
+        Step::Freeze { ms, .. } if !(1..=10_000).contains(ms) => {
+            bail!("ms must be from 1 to 10000 (a freeze longer than 10 s is a kill), not {ms}")
         }
         Step::Wait {
             measure: None,

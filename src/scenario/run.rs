@@ -433,6 +433,7 @@ impl<'a> Runner<'a> {
             }
             Step::Kill { tier, signal } => self.stack()?.kill(*tier, signal).await,
             Step::Restart { tier } => self.stack()?.restart(*tier).await,
+            Step::Freeze { tier, ms } => self.stack()?.freeze(*tier, *ms).await,
             Step::Proxy {
                 link,
                 mode,
@@ -1094,6 +1095,7 @@ fn describe(step: &Step) -> String {
         Step::Sim { method, path, .. } => format!("sim {method} {path}"),
         Step::Kill { tier, .. } => format!("kill {}", tier.name()),
         Step::Restart { tier } => format!("restart {}", tier.name()),
+        Step::Freeze { tier, ms } => format!("freeze {} {ms} ms", tier.name()),
         Step::Proxy { link, mode, .. } => format!("proxy {} {mode:?}", link.name()),
         Step::Connect { client, .. } => format!("connect {client}"),
         Step::Disconnect { client } => format!("disconnect {client}"),

@@ -290,6 +290,29 @@ impl Stack {
         Ok(())
     }
 
+    /// Stops a tier with SIGSTOP for `ms` milliseconds, then continues it.
+    pub async fn freeze(&mut self, tier: Tier, ms: u64) -> anyhow::Result<()> {
+        let i = self.index(tier);
+        let Some(r) = self.running[i].as_ref() else {
+            bail!(
+                "{} is not running (killed earlier and not restarted)",
+                tier.name()
+            );
+        };
+        let pid = r.child.id().to_string();
+        let signal = |sig: &str| -> anyhow::Result<()> {
+            let status = Command::new("kill")
+                .args([sig, &pid])
+                .status()
+                .context("cannot run kill")?;
+            anyhow::ensure!(status.success(), "kill {sig} {pid} failed: {status}");
+            Ok(())
+        };
+        signal("-STOP")?;
+        tokio::time::sleep(std::time::Duration::from_millis(ms)).await;
+        signal("-CONT")
+    }
+
     /// Starts a killed tier again, as it was started, and waits for its health.
     pub async fn restart(&mut self, tier: Tier) -> anyhow::Result<()> {
         let i = self.index(tier);
