@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use proto::hmi::{ErrorBody, Event, OperatorState};
-use proto::modbus::{feedback, Feedback, UNIT_ID};
+use proto::modbus::{feedback, CommandWord, Feedback, UNIT_ID};
 use tokio::sync::{broadcast, mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 use tokio::time::{sleep_until, timeout, Instant};
@@ -170,6 +170,27 @@ impl CycleTask {
                 biased;
                 _ = shutdown.cancelled() => break,
                 _ = sleep_until(next) => {}
+                Some(req) = self.commands.recv() => {
+                    // A command between two cycles is taken at once. One that
+                    // raises the quick stop (an emergency stop) also goes out
+                    // at once, in a transaction of its own, rather than at the
+                    // next cycle: the cycle's own transaction then takes the
+                    // feedback in as usual.
+                    let quick = |c: &Controller| c.setpoints().command.has(CommandWord::QUICK_STOP);
+                    let before = quick(&self.controller);
+                    let r = self.controller.command(req.op);
+                    let _ = req.reply.send(r);
+                    self.controller.refresh_command_word();
+                    if !before && quick(&self.controller) {
+                        if let Some(ctx) = link.as_mut() {
+                            self.metrics.urgent_transactions.fetch_add(1, Relaxed);
+                            if let Outcome::Lost(why) = self.transact(ctx, tx_timeout).await {
+                                tracing::warn!("the emergency stop's own transaction failed ({why}); the next cycle sends it again");
+                            }
+                        }
+                    }
+                    continue;
+                }
             }
             let start = Instant::now();
             if start > next + period {

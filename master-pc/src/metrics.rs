@@ -69,6 +69,8 @@ pub struct Metrics {
     pub modbus_timeouts: AtomicU64,
     /// Connections to motion-ctrl established.
     pub modbus_connects: AtomicU64,
+    /// Transactions of their own, between two cycles, for an emergency stop.
+    pub urgent_transactions: AtomicU64,
     /// FC23 round-trip latency.
     pub modbus_latency: Histogram,
     /// NDJSON clients connected now.
@@ -124,6 +126,11 @@ impl Metrics {
                 "modarm_master_modbus_connects_total",
                 "Connections to motion-ctrl established.",
                 c(&self.modbus_connects),
+            )
+            .counter(
+                "modarm_master_urgent_transactions_total",
+                "FC23 transactions of their own, between two cycles, that carried an emergency stop at once.",
+                c(&self.urgent_transactions),
             )
             .gauge(
                 "modarm_master_modbus_link_up",

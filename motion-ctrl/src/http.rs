@@ -149,6 +149,11 @@ async fn metrics(State(state): State<HttpState>) -> impl IntoResponse {
         "Times the cycle thread found a lock held and went on with the previous cycle's values.",
         get(&c.cycle_contended),
     )
+    .counter(
+        "modarm_motion_ctrl_urgent_quick_stops_total",
+        "Quick stops sent to the drives at once, between two SYNCs, when the master raised the quick stop bit.",
+        get(&c.urgent_quick_stops),
+    )
     .gauge(
         "modarm_motion_ctrl_bus_load_ratio",
         "CAN bus load over the last 50 cycles, fraction of 1 Mbit/s.",

@@ -4,7 +4,7 @@ use std::future::{ready, Ready};
 use std::net::SocketAddr;
 use std::sync::Arc;
 
-use proto::modbus::{setpoint, MapError};
+use proto::modbus::{setpoint, CommandWord, MapError};
 use tokio::net::TcpListener;
 use tokio::sync::{broadcast, OwnedSemaphorePermit, Semaphore};
 use tokio_modbus::server::tcp::{accept_tcp_connection, Server};
@@ -91,6 +91,7 @@ impl MapService {
                 return Err(ExceptionCode::ServerDeviceBusy);
             }
         }
+        let quick_stop_before = map.setpoints().command.has(CommandWord::QUICK_STOP);
         let r = match &req {
             Request::ReadHoldingRegisters(a, n) => {
                 map.read_holding(*a, *n).map(Response::ReadHoldingRegisters)
@@ -118,6 +119,9 @@ impl MapService {
             let sequence = map.setpoints().sequence;
             self.image
                 .stamp_setpoints(sequence, std::time::Instant::now());
+        }
+        if r.is_ok() && !quick_stop_before && map.setpoints().command.has(CommandWord::QUICK_STOP) {
+            self.image.quick_stop_now();
         }
         drop(map);
         r.map_err(|e| {

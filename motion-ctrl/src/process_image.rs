@@ -7,8 +7,9 @@
 //! microseconds and, if a task holds it, goes on with the previous cycle's
 //! values (counted in `cycle_contended`). Timing and counters are atomics.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Mutex, MutexGuard, TryLockError};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard, OnceLock, TryLockError};
+use std::thread::Thread;
 use std::time::{Duration, Instant};
 
 use proto::canopen::{NmtState, Tpdo1, Tpdo2};
@@ -112,6 +113,8 @@ pub struct Counters {
     pub boot_ups: AtomicU64,
     /// Cycle-thread accesses that found a lock held and used the previous cycle's values.
     pub cycle_contended: AtomicU64,
+    /// Quick stops sent at once between two SYNCs, on the master's raising the quick stop bit.
+    pub urgent_quick_stops: AtomicU64,
 }
 
 impl Counters {
@@ -153,6 +156,12 @@ pub struct ProcessImage {
     pub summary: Mutex<CycleSummary>,
     /// Counters.
     pub counters: Counters,
+    /// The master raised the quick stop bit since the cycle thread last
+    /// looked: it sends the quick stop to the drives at once, ahead of the
+    /// next SYNC ([`ProcessImage::quick_stop_now`]).
+    pub urgent_quick_stop: AtomicBool,
+    /// The cycle thread, to wake it for an urgent quick stop.
+    pub cycle_thread: OnceLock<Thread>,
 }
 
 impl ProcessImage {
@@ -179,6 +188,17 @@ impl ProcessImage {
             timing,
             summary: Mutex::new(CycleSummary::default()),
             counters: Counters::default(),
+            urgent_quick_stop: AtomicBool::new(false),
+            cycle_thread: OnceLock::new(),
+        }
+    }
+
+    /// Asks the cycle thread to send the quick stop now rather than after
+    /// the next SYNC: the drives then apply it at that SYNC, a cycle sooner.
+    pub fn quick_stop_now(&self) {
+        self.urgent_quick_stop.store(true, Ordering::Release);
+        if let Some(t) = self.cycle_thread.get() {
+            t.unpark();
         }
     }
 

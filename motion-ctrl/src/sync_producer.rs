@@ -86,8 +86,24 @@ impl SyncProducer {
         let mut out = CycleOutput::default();
         let origin = Instant::now();
         let mut deadline = origin + period;
+        let _ = self.image.cycle_thread.set(std::thread::current());
         while !stop.load(Ordering::Relaxed) {
-            wait_until(deadline, self.spin);
+            while wait_until(deadline, self.spin, &self.image.urgent_quick_stop) {
+                // The master raised the quick stop between two SYNCs: the
+                // quick stop goes to every drive now, holding its last
+                // target, so that the drives apply it at the coming SYNC,
+                // not the one after. The cycle sends it again after that
+                // SYNC, as it does for every trip.
+                self.image.urgent_quick_stop.store(false, Ordering::Release);
+                for j in 0..dof {
+                    let rpdo = Rpdo1 {
+                        controlword: Controlword::QUICK_STOP_CMD.0,
+                        target_position: out.rpdo[j].target_position,
+                    };
+                    self.send(&rpdo.frame((j + 1) as u8));
+                }
+                crate::process_image::Counters::bump(&self.image.counters.urgent_quick_stops);
+            }
             let start = Instant::now();
             let behind = self.image.timing.record(deadline - origin, start - origin);
             // Skip the periods already lost rather than bursting SYNCs to catch up.
@@ -140,16 +156,21 @@ impl SyncProducer {
 }
 
 /// Sleeps until `spin` before `deadline`, then spins until the deadline: the
-/// OS wakes a sleeping thread tens of microseconds late, a spinning one is on time.
-fn wait_until(deadline: Instant, spin: Duration) {
+/// OS wakes a sleeping thread tens of microseconds late, a spinning one is on
+/// time. Returns `true` early when `urgent` is set (the thread is unparked
+/// for it), `false` at the deadline.
+fn wait_until(deadline: Instant, spin: Duration, urgent: &AtomicBool) -> bool {
     loop {
+        if urgent.load(Ordering::Acquire) {
+            return true;
+        }
         let now = Instant::now();
         if now >= deadline {
-            return;
+            return false;
         }
         let left = deadline - now;
         if left > spin {
-            std::thread::sleep(left - spin);
+            std::thread::park_timeout(left - spin);
         } else {
             std::hint::spin_loop();
         }

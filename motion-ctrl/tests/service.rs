@@ -336,3 +336,67 @@ async fn stopping_leaves_the_drives_shut_down_and_pre_operational() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_quick_stop_from_the_master_reaches_the_drives_before_the_next_sync() {
+    use canbus::{Bus, BusSpec};
+    use proto::canopen::{Cob, Controlword, Rpdo1};
+    let spec = "udp://239.255.74.39:47139";
+    let (_drives, mc) = booted(spec).await;
+    let master = TestMaster::start(mc.modbus().await, 6);
+    master.set(CommandWord::ENABLE, 0, 0);
+    wait_for(5, "all drives enabled", || async {
+        master
+            .feedback()
+            .filter(|f| f.status.has(StatusWord::ALL_ENABLED))
+    })
+    .await;
+    // Listen to the bus from here on: SYNCs and node 1's RPDO1s, in order.
+    let bus = Bus::open(&spec.parse::<BusSpec>().unwrap()).unwrap();
+    let listener = tokio::spawn(async move {
+        let mut seen = Vec::new();
+        let end = tokio::time::Instant::now() + std::time::Duration::from_millis(400);
+        while let Ok(Ok(f)) = tokio::time::timeout_at(end, bus.recv()).await {
+            match Cob::of(&f) {
+                Cob::Sync => seen.push(None),
+                Cob::Rpdo1(1) => seen.push(Rpdo1::decode(&f).ok().map(|r| r.controlword)),
+                _ => {}
+            }
+        }
+        seen
+    });
+    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    master.set(CommandWord::ENABLE | CommandWord::QUICK_STOP, 0, 0);
+    let seen = listener.await.unwrap();
+    // The cycle sends node 1 one RPDO1 after each SYNC. The quick stop the
+    // master raised between two SYNCs goes out at once: node 1 sees its
+    // cycle's RPDO1 and then the quick stop before the next SYNC, rather
+    // than the quick stop only after it.
+    let quick = Controlword::QUICK_STOP_CMD.0;
+    let first = seen
+        .iter()
+        .position(|c| *c == Some(quick))
+        .expect("a quick stop RPDO1 for node 1");
+    let since_sync = seen[..first]
+        .iter()
+        .rev()
+        .take_while(|c| c.is_some())
+        .count();
+    assert!(
+        since_sync >= 1,
+        "the first quick stop RPDO1 came right after a SYNC, not between two: {seen:?}"
+    );
+    let fb = wait_feedback(
+        &mut mc.modbus().await,
+        2,
+        "every drive in quick stop",
+        |fb| {
+            (0..6).all(|j| {
+                Statusword(fb.joints[j].drive_status).state() == Cia402State::QuickStopActive
+            })
+        },
+    )
+    .await;
+    assert_eq!(fb.fault, FaultCode::EmergencyStop as u16);
+    mc.stop().await;
+}
