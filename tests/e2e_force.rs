@@ -276,11 +276,9 @@ fn force_mode_holds_20_n_on_a_20_kn_per_m_table_for_5_s() {
     // The step response, from drive-sim's contact state: F = k·depth.
     let mut trace: Vec<(f64, f64)> = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(20);
-    // The issue's target is ±10 %, printed below as a figure. The assertion
-    // is ±30 %: on this shared VM the master's force estimate has been seen
-    // 25 % off after a stall, and the mode then regulated the plant to 15 N
-    // (open in the master issue). ±30 % still fails a mode that does not
-    // regulate.
+    // The issue's target: a steady-state error within 10 % (asserted on the
+    // mean from 0.5 s after the force first stayed within ±30 %), no
+    // sustained oscillation (every sample of the 5 s hold within ±30 %).
     let band = 0.3 * 20.0;
     loop {
         let (t, p) = plant_flange(&sim);
@@ -339,6 +337,10 @@ fn force_mode_holds_20_n_on_a_20_kn_per_m_table_for_5_s() {
     assert!(
         lo >= 14.0 && hi <= 26.0,
         "the contact force left 20 N ± 30 % in the 5 s hold: {lo:.2}–{hi:.2} N"
+    );
+    assert!(
+        (mean - 20.0).abs() <= 2.0,
+        "the steady-state contact force is {mean:.2} N, more than 10 % off 20 N"
     );
     // Telemetry carries the mode, the setpoint and the estimated wrench (the
     // table pushes up on the flange).
