@@ -18,6 +18,17 @@ async fn booted(spec: &str) -> (TestDrives, Running) {
     (drives, mc)
 }
 
+/// Has `master` enable the drives (hold mode, target 0) and waits until all are enabled.
+async fn enable(master: &TestMaster) {
+    master.set(CommandWord::ENABLE, 0, 0);
+    wait_for(5, "all drives enabled", || async {
+        master
+            .feedback()
+            .filter(|f| f.status.has(StatusWord::ALL_ENABLED))
+    })
+    .await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn boot_reaches_bus_ok_and_reports_it() {
     let spec = "udp://239.255.74.31:47131";
@@ -317,13 +328,7 @@ async fn stopping_leaves_the_drives_shut_down_and_pre_operational() {
         master.feedback()
     })
     .await;
-    master.set(CommandWord::ENABLE, 0, 0);
-    wait_for(5, "all drives enabled", || async {
-        master
-            .feedback()
-            .filter(|f| f.status.has(StatusWord::ALL_ENABLED))
-    })
-    .await;
+    enable(&master).await;
     mc.stop().await;
     tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     let states = drives.states.lock().unwrap().clone();
@@ -344,13 +349,7 @@ async fn a_quick_stop_from_the_master_reaches_the_drives_before_the_next_sync() 
     let spec = "udp://239.255.74.39:47139";
     let (_drives, mc) = booted(spec).await;
     let master = TestMaster::start(mc.modbus().await, 6);
-    master.set(CommandWord::ENABLE, 0, 0);
-    wait_for(5, "all drives enabled", || async {
-        master
-            .feedback()
-            .filter(|f| f.status.has(StatusWord::ALL_ENABLED))
-    })
-    .await;
+    enable(&master).await;
     // Listen to the bus from here on: SYNCs and node 1's RPDO1s, in order.
     let bus = Bus::open(&spec.parse::<BusSpec>().unwrap()).unwrap();
     let listener = tokio::spawn(async move {
