@@ -3,6 +3,7 @@
 mod bench;
 mod health;
 mod kin_cli;
+mod ports;
 mod relaxed;
 mod scenario;
 mod up;

@@ -216,14 +216,6 @@ impl Launcher {
     }
 }
 
-/// A port on `host` that nothing listens on now.
-pub fn free_port(host: &str) -> anyhow::Result<u16> {
-    Ok(TcpListener::bind((host, 0))
-        .with_context(|| format!("cannot bind {host}:0 to find a free port"))?
-        .local_addr()?
-        .port())
-}
-
 /// `bytes` random bytes from the kernel, as hex.
 pub fn random_hex(bytes: usize) -> anyhow::Result<String> {
     let mut buf = vec![0u8; bytes];
@@ -356,6 +348,9 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
                     .is_some()
         };
         let host = args.host.clone();
+        let mut free = crate::ports::free_ports(&host, 6)
+            .with_context(|| format!("cannot find free ports on {host}"))?
+            .into_iter();
         for (name, port) in [
             ("hmi-port", &mut args.hmi_port),
             ("master-port", &mut args.master_port),
@@ -365,7 +360,7 @@ pub fn run(mut args: UpArgs) -> anyhow::Result<()> {
             ("sim-port", &mut args.sim_port),
         ] {
             if !given(name) {
-                *port = free_port(&host)?;
+                *port = free.next().expect("six ports");
             }
         }
     }

@@ -122,13 +122,8 @@ impl Drop for Service {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .expect("bind")
-        .local_addr()
-        .expect("addr")
-        .port()
-}
+#[path = "../src/ports.rs"]
+mod ports;
 
 /// Runs a script of tests/python with `args`; panics with its output unless it succeeds.
 fn run_script(py: &PathBuf, script: &str, args: &[&str]) -> String {
@@ -186,7 +181,8 @@ fn pymodbus_and_canopen_check_the_field_contracts() {
         200 + (pid % 50) as u8,
         45000 + (pid % 4000) as u16
     );
-    let (sim_port, modbus_port, mc_http) = (free_port(), free_port(), free_port());
+    let free = ports::free_ports("127.0.0.1", 3).expect("free ports");
+    let (sim_port, modbus_port, mc_http) = (free[0], free[1], free[2]);
     // The drives' relaxed watchdog of the end-to-end tests (this shared VM
     // stalls). The master here is a CPython script, not a 2 ms real-time
     // loop: motion-ctrl's sequence watchdog gets 250 cycles (0.5 s); its

@@ -103,18 +103,11 @@ impl Stack {
     /// Starts the system `spec` describes; the services' output goes to `log`.
     pub async fn start(spec: &SystemSpec, log: &Path, bus_tag: u16) -> anyhow::Result<Stack> {
         let host = "127.0.0.1";
-        // Six distinct free ports: the listeners are held until all are chosen,
-        // so the kernel cannot hand out one port twice.
-        let held: Vec<std::net::TcpListener> = (0..6)
-            .map(|_| std::net::TcpListener::bind((host, 0)))
-            .collect::<Result<_, _>>()
-            .context("cannot find free ports on 127.0.0.1")?;
-        let mut free = held
-            .iter()
-            .map(|l| l.local_addr().map(|a| a.port().to_string()))
-            .collect::<Result<Vec<_>, _>>()?
-            .into_iter();
-        drop(held);
+        // Six distinct free ports, below the ephemeral range (crate::ports).
+        let mut free = crate::ports::free_ports(host, 6)
+            .context("cannot find free ports on 127.0.0.1")?
+            .into_iter()
+            .map(|p| p.to_string());
         let mut port = |_: ()| -> anyhow::Result<String> { Ok(free.next().expect("six ports")) };
         let modbus_port = port(())?;
         let master_port = port(())?;

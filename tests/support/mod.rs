@@ -94,11 +94,16 @@ impl System {
         });
         let ready = match rx.recv_timeout(Duration::from_secs(120)) {
             Ok(v) => v,
-            Err(_) => {
+            Err(e) => {
                 let _ = up.kill();
+                let what = match e {
+                    mpsc::RecvTimeoutError::Timeout => "did not become ready within 120 s",
+                    mpsc::RecvTimeoutError::Disconnected => "exited before it was ready",
+                };
                 panic!(
-                    "modarm up did not become ready within 120 s; see {}/up-{tag}.log",
-                    env!("CARGO_TARGET_TMPDIR")
+                    "modarm up {what}; see {}/up-{tag}.log:\n{}",
+                    env!("CARGO_TARGET_TMPDIR"),
+                    System::log_problems(tag, 10)
                 );
             }
         };
@@ -116,7 +121,7 @@ impl System {
         let text = std::fs::read_to_string(&path).unwrap_or_default();
         let lines: Vec<&str> = text
             .lines()
-            .filter(|l| l.contains("WARN") || l.contains("ERROR"))
+            .filter(|l| l.contains("WARN") || l.contains("ERROR") || l.starts_with("Error"))
             .collect();
         let from = lines.len().saturating_sub(n);
         format!("{path}, last warnings:\n{}", lines[from..].join("\n"))
