@@ -391,9 +391,9 @@ struct FkCheck<'a> {
     /// The target position, world.
     tp: Vector3<f64>,
     /// The shared joints' values the frames below are for.
-    prev: [f64; MAX_JOINTS],
+    prev: [f64; MAX_SHARED],
     /// The frame after each shared joint for `prev`.
-    frames: [(Cols, Vector3<f64>); MAX_JOINTS],
+    frames: [(Cols, Vector3<f64>); MAX_SHARED],
     /// How many entries of `prev` and `frames` are valid.
     valid: usize,
     /// `Aᵀ·tr·tool_rᵀ` for the shared joints `prev`, as columns.
@@ -401,6 +401,11 @@ struct FkCheck<'a> {
     /// `Aᵀ·(tp − a)` for the shared joints `prev`.
     tl: Vector3<f64>,
 }
+
+/// The most leading joints candidates share (a spherical wrist's arm):
+/// the shared frames are kept for no more, so that setting up a check
+/// writes 3 frames, not [`MAX_JOINTS`].
+const MAX_SHARED: usize = 3;
 
 /// The identity as columns.
 const IDENTITY: Cols = [
@@ -418,11 +423,11 @@ impl<'a> FkCheck<'a> {
         let trt = tr * asm.tool_r.transpose();
         FkCheck {
             asm,
-            split: split.min(asm.dof()),
+            split: split.min(asm.dof()).min(MAX_SHARED),
             trt,
             tp: *tp,
-            prev: [0.0; MAX_JOINTS],
-            frames: [(IDENTITY, Vector3::zeros()); MAX_JOINTS],
+            prev: [0.0; MAX_SHARED],
+            frames: [(IDENTITY, Vector3::zeros()); MAX_SHARED],
             valid: 0,
             // With no shared joints, A is the identity.
             m: columns(&trt),
@@ -508,9 +513,11 @@ impl<'a> FkCheck<'a> {
 fn angle_between(a: &Cols, b: &Cols, exact: impl FnOnce() -> f64) -> f64 {
     let d2 =
         (a[0] - b[0]).norm_squared() + (a[1] - b[1]).norm_squared() + (a[2] - b[2]).norm_squared();
-    let x = (d2 * 0.125).sqrt();
-    if x < 1e-8 {
-        2.0 * x
+    // The test on x² = d2/8 < 10⁻¹⁶ (x < 10⁻⁸), so that the branch
+    // does not wait on the square root.
+    let x2 = d2 * 0.125;
+    if x2 < 1e-16 {
+        2.0 * x2.sqrt()
     } else {
         exact()
     }
@@ -627,8 +634,10 @@ impl Assembly {
             finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
         }
         // The sines and cosines the checks need beyond the shared joints.
-        let split = planes.arm_joints().min(n);
-        let mut sc = [[(0.0, 1.0); MAX_JOINTS]; 8];
+        let split = fk.split;
+        // Only the entries from `split` on are read (all zero bits, so
+        // the start is a plain clear).
+        let mut sc = [[(0.0, 0.0); MAX_JOINTS]; 8];
         for (q, sc) in qs[..cands.len()].iter().zip(&mut sc) {
             for i in split..n {
                 sc[i] = crate::trig::sin_cos(q[i]);
@@ -641,15 +650,17 @@ impl Assembly {
             }
         }
         let mut count = 0;
-        // The accepted solutions in the order found; sorted into `out` below.
-        let mut found = [AnalyticSolution::EMPTY; 8];
+        // The accepted candidates in the order found, and their squared
+        // distances from the seed; placed into `out` below.
+        let mut accepted = [0usize; 8];
+        let mut dists = [0.0; 8];
+        let all_inside = (1u32 << n) - 1;
         for k in 0..cands.len() {
             if !finite[k] {
                 continue;
             }
-            let q = qs[k];
+            let q = &qs[k];
             let (pe, re) = errors[k];
-            let within_limits = inside[k] == (1u32 << n) - 1;
             out.closest = out.closest.min(pe);
             // Verified by FK: the position always, the orientation where
             // the task asks for all of it.
@@ -658,43 +669,45 @@ impl Assembly {
             {
                 continue;
             }
-            if found[..count].iter().any(|s| {
-                s.q[..n]
+            if accepted[..count].iter().any(|&j| {
+                qs[j][..n]
                     .iter()
                     .zip(&q[..n])
                     .all(|(a, b)| (a - b).abs() < 1e-9)
             }) {
                 continue;
             }
-            if !within_limits && !opts.keep_outside_limits {
+            if inside[k] != all_inside && !opts.keep_outside_limits {
                 continue;
             }
-            let dist = q[..n]
+            accepted[count] = k;
+            dists[count] = q[..n]
                 .iter()
                 .zip(seed)
                 .map(|(a, b)| (a - b) * (a - b))
                 .sum();
-            found[count] = AnalyticSolution {
-                q,
-                dof: n,
-                within_limits,
-                position_error: pe,
-                orientation_error: re,
-                dist,
-            };
             count += 1;
         }
         // Nearest the seed first, stable: each solution's place is the
         // number of solutions before it in that order (nearer, or as near
         // and found earlier), counted without jumps (a sort's comparisons
         // of random distances are jumps the processor mispredicts), and
-        // each solution is copied once, to its place.
-        for (i, s) in found[..count].iter().enumerate() {
+        // each solution is written once, in its place.
+        for i in 0..count {
             let mut place = 0;
-            for (j, t) in found[..count].iter().enumerate() {
-                place += usize::from(t.dist < s.dist || (t.dist == s.dist && j < i));
+            for j in 0..count {
+                place += usize::from(dists[j] < dists[i] || (dists[j] == dists[i] && j < i));
             }
-            out.items[place] = *s;
+            let k = accepted[i];
+            let (pe, re) = errors[k];
+            out.items[place] = AnalyticSolution {
+                q: qs[k],
+                dof: n,
+                within_limits: inside[k] == all_inside,
+                position_error: pe,
+                orientation_error: re,
+                dist: dists[i],
+            };
         }
         let items = &mut out.items[..count];
         out.len = count;

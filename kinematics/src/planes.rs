@@ -16,9 +16,7 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::assembly::Assembly;
-use crate::subproblems::{
-    phase, rot, rot_sc, rotation, sp1, sp1_sc, sp3, sp4, trig_sc, Angle, EPS,
-};
+use crate::subproblems::{phase, rot, rotation, sp1, sp3, sp4, trig_sc, Angle, UnitAxis, EPS};
 
 /// Where two or more lines `(point, unit direction)` meet, if they do.
 pub(crate) fn meet(lines: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>> {
@@ -42,6 +40,9 @@ pub(crate) fn meet(lines: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64
 type Axis = (Vector3<f64>, Vector3<f64>);
 
 /// The shape an assembly's IK decomposes into.
+// One per assembly, so the variants' sizes do not matter, and unboxed the
+// hot path reads the spherical wrist without following a pointer.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) enum Decomposition {
     /// Base turn, a plane of two parallel joints, a spherical wrist.
@@ -54,18 +55,23 @@ pub(crate) enum Decomposition {
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct SphericalWrist {
     h: [Vector3<f64>; 6],
+    /// The same axes with their shapes, for the turns of [`Self::solve`].
+    ax: [UnitAxis; 6],
     p01: Vector3<f64>,
     p12: Vector3<f64>,
     p23: Vector3<f64>,
     p34: Vector3<f64>,
     p6t: Vector3<f64>,
     r_home: Matrix3<f64>,
+    /// `r_home` is the identity (the flange frame is clocked to the
+    /// world's at θ = 0, as paper-6dof's is): no product to take.
+    home_identity: bool,
     /// Lateral offset of the wrist centre from the arm plane.
     d: f64,
     /// Sign of joint 3's axis against joint 2's.
     s12: f64,
     /// A unit vector across the flange roll axis.
-    u: Vector3<f64>,
+    u: UnitAxis,
     /// The elbow triangle's fixed part (subproblem 3 on joint 3), if the
     /// forearm does not lie on joint 3's axis.
     elbow: Option<Elbow>,
@@ -94,9 +100,9 @@ struct Elbow {
 #[derive(Debug, Clone, PartialEq)]
 struct Wrist {
     /// `k1 = −h4`.
-    k1: Vector3<f64>,
+    k1: UnitAxis,
     /// `k2 = h5`.
-    k2: Vector3<f64>,
+    k2: UnitAxis,
     /// `k1·k2`.
     mu: f64,
     /// `1/(1 − mu²)`, so that the wrist multiplies instead of dividing.
@@ -230,7 +236,10 @@ impl SphericalWrist {
         axes: &[Axis],
         (r_home, p_home): (Matrix3<f64>, Vector3<f64>),
     ) -> Option<SphericalWrist> {
-        let h: [Vector3<f64>; 6] = std::array::from_fn(|i| axes[i].0);
+        // Axes along coordinate axes to 1e-12 are snapped to them, so
+        // that the specialised turns and the vectors agree exactly.
+        let ax: [UnitAxis; 6] = std::array::from_fn(|i| UnitAxis::new(axes[i].0));
+        let h: [Vector3<f64>; 6] = std::array::from_fn(|i| ax[i].v);
         let o: [Vector3<f64>; 6] = std::array::from_fn(|i| axes[i].1);
         let w = meet(&[(o[3], h[3]), (o[4], h[4]), (o[5], h[5])])?;
         if !parallel(&h[1], &h[2]) || parallel(&h[0], &h[1]) {
@@ -251,19 +260,21 @@ impl SphericalWrist {
         let square = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).abs() < 1e-12;
         Some(SphericalWrist {
             h,
+            ax,
             p01: o[0],
             p12,
             p23,
             p34,
             p6t: p_home - w,
             r_home,
+            home_identity: r_home == Matrix3::identity(),
             d: h[1].dot(&(p12 + p23 + p34)),
             s12: h[2].dot(&h[1]).signum(),
-            u: across(&h[5]),
+            u: UnitAxis::new(across(&h[5])),
             elbow,
             wrist: Wrist {
-                k1,
-                k2,
+                k1: UnitAxis::new(k1),
+                k2: UnitAxis::new(k2),
                 mu,
                 inv_s2: 1.0 / (1.0 - mu * mu),
                 a2: k2.dot(&h[5]),
@@ -279,16 +290,20 @@ impl SphericalWrist {
     /// angle-sum identities and from the subproblems' own square roots,
     /// and the wrist flip is free where the wrist allows it.
     fn solve(&self, r: &Matrix3<f64>, p: &Vector3<f64>, seed: &[f64], out: &mut Candidates) {
-        let h = &self.h;
+        let (h, ax) = (&self.h, &self.ax);
         let Some(elbow) = &self.elbow else {
             return;
         };
-        let rt = r * self.r_home.transpose();
+        let rt = if self.home_identity {
+            *r
+        } else {
+            r * self.r_home.transpose()
+        };
         let p16 = p - rt * self.p6t - self.p01;
         // The wrist only needs two directions of the remaining rotation
         // R36 = rot(h2, −σ)·rot(h1, θ)·rt: turning the vectors is cheaper
         // than multiplying matrices.
-        let (t6, u6) = (rt * h[5], rt * self.u);
+        let (t6, u6) = (ax[5].through(&rt), self.u.through(&rt));
         // Plane 1's attitude about the base: the wrist centre must lie in
         // the plane the parallel joints move in (subproblem 4).
         let pp = p16 - h[0] * h[0].dot(&p16);
@@ -314,8 +329,8 @@ impl SphericalWrist {
         ); 4];
         let mut count = 0;
         for &(t0, s0, c0) in &t0s[..k0] {
-            let v = rot_sc(&h[0], s0, c0, &p16) - self.p12;
-            let (t1, u1) = (rot_sc(&h[0], s0, c0, &t6), rot_sc(&h[0], s0, c0, &u6));
+            let v = ax[0].rot(s0, c0, &p16) - self.p12;
+            let (t1, u1) = (ax[0].rot(s0, c0, &t6), ax[0].rot(s0, c0, &u6));
             // Position matching in plane 1: the elbow triangle.
             let Some((q2s, k2)) = trig_sc(elbow.r, elbow.phi, elbow.c0 - v.norm_squared() / 2.0)
             else {
@@ -328,8 +343,8 @@ impl SphericalWrist {
         }
         let mut arms = [(Vector3::zeros(), Vector3::zeros(), [0.0; 3]); 4];
         for (&(t0, v, t1, u1, (q2, s2, c2)), arm) in elbows[..count].iter().zip(&mut arms) {
-            let reach = self.p23 + rot_sc(&h[2], s2, c2, &self.p34);
-            let (q1, s1, c1) = sp1_sc(&h[1], &reach, &v).unwrap_or_else(|| {
+            let reach = self.p23 + ax[2].rot(s2, c2, &self.p34);
+            let (q1, s1, c1) = ax[1].sp1_sc(&reach, &v).unwrap_or_else(|| {
                 let (s, c) = crate::trig::sin_cos(seed[1]);
                 (seed[1], s, c)
             });
@@ -337,8 +352,8 @@ impl SphericalWrist {
             // sine and cosine follow from theirs.
             let s2 = self.s12 * s2;
             let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
-            let target = rot_sc(&h[1], -ss, cs, &t1);
-            let w0 = rot_sc(&h[1], -ss, cs, &u1);
+            let target = ax[1].rot(-ss, cs, &t1);
+            let w0 = ax[1].rot(-ss, cs, &u1);
             *arm = (target, w0, [-t0, q1, q2]);
         }
         let mut pairs = [([((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2], 0, false); 4];
@@ -365,9 +380,8 @@ impl SphericalWrist {
         let beta = (wr.a2 - wr.mu * a1) * wr.inv_s2;
         let g2 = (target.norm_squared() - alpha * alpha - beta * beta - 2.0 * alpha * beta * wr.mu)
             * wr.inv_n2;
-        let base = wr.k1 * alpha + wr.k2 * beta;
-        let solve =
-            |c: Vector3<f64>| Some((sp1_sc(&wr.k1, target, &c)?, sp1_sc(&wr.k2, &h[5], &c)?));
+        let base = wr.k1.v * alpha + wr.k2.v * beta;
+        let solve = |c: Vector3<f64>| self.wrist_angles(target, &c);
         // With the flip, the second pair is the first's mirror; else both
         // are solved (and either failing means a free angle).
         let mut flip = false;
@@ -387,14 +401,23 @@ impl SphericalWrist {
         let (pairs, count) = found.unwrap_or_else(|| {
             // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
             let (s3, c3) = crate::trig::sin_cos(seed[3]);
-            let t = rot_sc(&h[3], -s3, c3, target);
-            let q4 = sp1_sc(&h[4], &h[5], &t).unwrap_or_else(|| {
+            let t = self.ax[3].rot(-s3, c3, target);
+            let q4 = self.ax[4].sp1_sc(&h[5], &t).unwrap_or_else(|| {
                 let (s, c) = crate::trig::sin_cos(seed[4]);
                 (seed[4], s, c)
             });
             ([((seed[3], s3, c3), q4); 2], 1)
         });
         (pairs, count, flip)
+    }
+
+    /// θ4 and θ5 that take `target` and h6 to `c` (subproblem 1 twice).
+    /// Inlined: a call would spill every live register (none survive a
+    /// call in the x86-64 ABI), once per arm configuration.
+    #[inline(always)]
+    fn wrist_angles(&self, target: &Vector3<f64>, c: &Vector3<f64>) -> Option<(Angle, Angle)> {
+        let wr = &self.wrist;
+        Some((wr.k1.sp1_sc(target, c)?, wr.k2.sp1_sc(&self.h[5], c)?))
     }
 
     /// The candidates of one arm configuration `arm` from its wrist pairs:
@@ -409,10 +432,10 @@ impl SphericalWrist {
         seed: &[f64],
         out: &mut Candidates,
     ) {
-        let h = &self.h;
+        let ax = &self.ax;
         for &((q3, s3, c3), (q4, s4, c4)) in &pairs[..count] {
-            let w = rot_sc(&h[4], -s4, c4, &rot_sc(&h[3], -s3, c3, w0));
-            let q5 = sp1(&h[5], &self.u, &w).unwrap_or(seed[5]);
+            let w = ax[4].rot(-s4, c4, &ax[3].rot(-s3, c3, w0));
+            let q5 = ax[5].sp1(&self.u.v, &w).unwrap_or(seed[5]);
             let [q0, q1, q2] = arm;
             out.push([q0, q1, q2, q3, q4, q5, 0.0, 0.0]);
             if flip {
@@ -420,6 +443,21 @@ impl SphericalWrist {
                 out.push([q0, q1, q2, q3 + pi, -q4, q5 + pi, 0.0, 0.0]);
             }
         }
+    }
+}
+
+#[cfg(test)]
+impl SphericalWrist {
+    /// The same decomposition with every axis turned by Rodrigues'
+    /// formula: the general path the specialised turns must agree with.
+    fn general(&self) -> SphericalWrist {
+        let mut g = self.clone();
+        g.ax = self.ax.map(|a| UnitAxis::general(a.v));
+        g.wrist.k1 = UnitAxis::general(self.wrist.k1.v);
+        g.wrist.k2 = UnitAxis::general(self.wrist.k2.v);
+        g.u = UnitAxis::general(self.u.v);
+        g.home_identity = false;
+        g
     }
 }
 
@@ -514,6 +552,57 @@ mod tests {
     fn same(a: f64, b: f64) -> bool {
         let d = (a - b).rem_euclid(std::f64::consts::TAU);
         d.min(std::f64::consts::TAU - d) < 1e-9
+    }
+
+    /// paper-6dof with a link that twists the forearm by 25° before j4
+    /// (j5's axis is then no coordinate axis) and, with `tilt`, one that
+    /// tilts the whole arm on its base (no axis is one).
+    fn skewed(tilt: bool) -> Assembly {
+        let mut text = include_str!("../data/assemblies/paper-6dof.toml").replace(
+            "[[module]]\njoint = \"rotary\"\nname = \"j4\"",
+            "[[module]]\nlink = \"tube\"\ntheta_deg = 25.0\n\n[[module]]\njoint = \"rotary\"\nname = \"j4\"",
+        );
+        if tilt {
+            text = text.replace(
+                "payload_kg = 1.0\n",
+                "payload_kg = 1.0\n\n[[module]]\nlink = \"tube\"\ntheta_deg = 30.0\nbeta_deg = 20.0\n",
+            );
+        }
+        Assembly::from_toml_str(&text, "skewed.toml", &crate::Catalog::builtin()).unwrap()
+    }
+
+    #[test]
+    fn coordinate_axes_are_recognised_and_turn_as_the_general_ones() {
+        use crate::subproblems::Shape;
+        let cases = [
+            (Assembly::builtin("paper-6dof").unwrap(), 0),
+            (skewed(false), 1),
+            (skewed(true), 6),
+        ];
+        for (arm, general_axes) in cases {
+            let Some(Decomposition::SphericalWrist(fast)) = arm.planes.clone() else {
+                panic!("{} has a spherical wrist", arm.name());
+            };
+            let shapes = fast.ax.map(|a| a.shape());
+            let count = shapes.iter().filter(|s| **s == Shape::General).count();
+            assert_eq!(count, general_axes, "{shapes:?}");
+            let slow = fast.general();
+            for k in 0..500 {
+                let q: Vec<f64> = (0..6)
+                    .map(|i| ((k * 7 + i * 13) as f64 * 0.37).sin() * 3.0)
+                    .collect();
+                let (r, p) = arm.fk_parts(&q);
+                let seed = [0.1; 6];
+                let (mut a, mut b) = (Candidates::new(), Candidates::new());
+                fast.solve(&r, &p, &seed, &mut a);
+                slow.solve(&r, &p, &seed, &mut b);
+                assert_eq!(a.len, b.len, "{q:?}");
+                assert!(a.len > 0, "{q:?}");
+                for (c, d) in a.as_slice().iter().zip(b.as_slice()) {
+                    assert!((0..6).all(|i| same(c[i], d[i])), "{c:?} {d:?} for {q:?}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -33,6 +33,137 @@ pub(crate) fn rotation_sc(k: &Vector3<f64>, s: f64, c: f64) -> Matrix3<f64> {
     Matrix3::identity() * c + kx * s + k * k.transpose() * (1.0 - c)
 }
 
+/// A unit joint axis and its shape, found once when the assembly loads:
+/// most modular arms turn about signed coordinate axes at θ = 0 (their
+/// connectors sit at multiples of 90°), where a turn is 4 multiplies and
+/// 2 adds instead of Rodrigues' ≈ 25 operations. The shape is fixed per
+/// assembly, so the `match` below is always predicted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct UnitAxis {
+    /// The axis.
+    pub(crate) v: Vector3<f64>,
+    /// Which signed coordinate axis it is, if it is one.
+    shape: Shape,
+    /// Its sign along that axis (1 for a general axis).
+    sign: f64,
+}
+
+/// The shape of a [`UnitAxis`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Shape {
+    X,
+    Y,
+    Z,
+    General,
+}
+
+impl UnitAxis {
+    /// The axis `v` (unit), recognised as a signed coordinate axis when
+    /// it is one to 1e-12 (and then snapped to it exactly).
+    pub(crate) fn new(v: Vector3<f64>) -> UnitAxis {
+        for (i, shape) in [Shape::X, Shape::Y, Shape::Z].into_iter().enumerate() {
+            let rest = (0..3).filter(|&j| j != i).map(|j| v[j].abs()).sum::<f64>();
+            if rest < 1e-12 && (v[i].abs() - 1.0).abs() < 1e-12 {
+                let sign = v[i].signum();
+                let mut e = Vector3::zeros();
+                e[i] = sign;
+                return UnitAxis { v: e, shape, sign };
+            }
+        }
+        UnitAxis::general(v)
+    }
+
+    /// The axis `v` turned by Rodrigues' formula whatever its direction
+    /// (what [`UnitAxis::new`] falls back to; the tests compare the two).
+    pub(crate) fn general(v: Vector3<f64>) -> UnitAxis {
+        UnitAxis {
+            v,
+            shape: Shape::General,
+            sign: 1.0,
+        }
+    }
+
+    /// The axis' shape.
+    #[cfg(test)]
+    pub(crate) fn shape(&self) -> Shape {
+        self.shape
+    }
+
+    /// `rot(k, θ)·p` given `sin θ` and `cos θ` (as [`rot_sc`]).
+    #[inline(always)]
+    pub(crate) fn rot(&self, s: f64, c: f64, p: &Vector3<f64>) -> Vector3<f64> {
+        // A turn by θ about −e is a turn by −θ about e.
+        let s = s * self.sign;
+        match self.shape {
+            Shape::X => Vector3::new(p.x, c * p.y - s * p.z, s * p.y + c * p.z),
+            Shape::Y => Vector3::new(c * p.x + s * p.z, p.y, c * p.z - s * p.x),
+            Shape::Z => Vector3::new(c * p.x - s * p.y, s * p.x + c * p.y, p.z),
+            Shape::General => rot_sc(&self.v, s, c, p),
+        }
+    }
+
+    /// Subproblem 1 with the angle's sine and cosine (as [`sp1_sc`]).
+    #[inline(always)]
+    pub(crate) fn sp1_sc(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Angle> {
+        // The two components across the axis, in the order that makes
+        // their 2-D cross product the turn about +e.
+        let (a, b) = match self.shape {
+            Shape::X => ((p1.y, p1.z), (p2.y, p2.z)),
+            Shape::Y => ((p1.z, p1.x), (p2.z, p2.x)),
+            Shape::Z => ((p1.x, p1.y), (p2.x, p2.y)),
+            Shape::General => return sp1_sc(&self.v, p1, p2),
+        };
+        let (na, nb) = (a.0 * a.0 + a.1 * a.1, b.0 * b.0 + b.1 * b.1);
+        if na < EPS * EPS || nb < EPS * EPS {
+            return None;
+        }
+        let (y, x) = (self.sign * (a.0 * b.1 - a.1 * b.0), a.0 * b.0 + a.1 * b.1);
+        let inv = 1.0 / (na * nb).sqrt();
+        Some((crate::trig::atan2(y, x), y * inv, x * inv))
+    }
+
+    /// Subproblem 1, the angle alone (as [`sp1`]).
+    #[inline(always)]
+    pub(crate) fn sp1(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<f64> {
+        let (a, b) = match self.shape {
+            Shape::X => ((p1.y, p1.z), (p2.y, p2.z)),
+            Shape::Y => ((p1.z, p1.x), (p2.z, p2.x)),
+            Shape::Z => ((p1.x, p1.y), (p2.x, p2.y)),
+            Shape::General => return sp1(&self.v, p1, p2),
+        };
+        let (na, nb) = (a.0 * a.0 + a.1 * a.1, b.0 * b.0 + b.1 * b.1);
+        if na < EPS * EPS || nb < EPS * EPS {
+            return None;
+        }
+        Some(crate::trig::atan2(
+            self.sign * (a.0 * b.1 - a.1 * b.0),
+            a.0 * b.0 + a.1 * b.1,
+        ))
+    }
+
+    /// `m·k`: a signed column of `m` for a coordinate axis.
+    #[inline(always)]
+    pub(crate) fn through(&self, m: &Matrix3<f64>) -> Vector3<f64> {
+        match self.shape {
+            Shape::X => m.column(0) * self.sign,
+            Shape::Y => m.column(1) * self.sign,
+            Shape::Z => m.column(2) * self.sign,
+            Shape::General => m * self.v,
+        }
+    }
+
+    /// `k·p`.
+    #[inline(always)]
+    pub(crate) fn dot(&self, p: &Vector3<f64>) -> f64 {
+        match self.shape {
+            Shape::X => self.sign * p.x,
+            Shape::Y => self.sign * p.y,
+            Shape::Z => self.sign * p.z,
+            Shape::General => self.v.dot(p),
+        }
+    }
+}
+
 /// An angle with its sine and cosine: `(θ, sin θ, cos θ)`.
 pub(crate) type Angle = (f64, f64, f64);
 

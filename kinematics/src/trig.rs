@@ -243,7 +243,10 @@ fn atan_pos(x: f64) -> f64 {
 
 /// `atan2(y, x)`, within an ulp or two of the standard library's (which is
 /// a libm call); falls back to it for non-finite input and extreme ratios.
-#[inline]
+/// Always inlined: a call spills every live floating-point register (the
+/// x86-64 ABI keeps none across calls), and the closed form calls it
+/// about 20 times with many values live.
+#[inline(always)]
 pub(crate) fn atan2(y: f64, x: f64) -> f64 {
     let (ax, ay) = (x.abs(), y.abs());
     if !(ax.is_finite() && ay.is_finite())

@@ -221,6 +221,54 @@ fn the_solver_follows_the_structure_not_the_name() {
     assert_eq!(arm.ik_solver(), Solver::Numeric);
 }
 
+#[test]
+fn arms_with_skewed_axes_are_solved_in_closed_form_too() {
+    // paper-6dof tilted on its base (30° about its axis, 20° over) and
+    // with its forearm twisted 25° before j4: no joint axis is a
+    // coordinate axis, so every turn of the closed form takes the general
+    // path, and every solution must still check against a plain FK.
+    let text = include_str!("../data/assemblies/paper-6dof.toml")
+        .replace(
+            "payload_kg = 1.0\n",
+            "payload_kg = 1.0\n\n[[module]]\nlink = \"tube\"\ntheta_deg = 30.0\nbeta_deg = 20.0\n",
+        )
+        .replace(
+            "[[module]]\njoint = \"rotary\"\nname = \"j4\"",
+            "[[module]]\nlink = \"tube\"\ntheta_deg = 25.0\n\n[[module]]\njoint = \"rotary\"\nname = \"j4\"",
+        );
+    let arm =
+        Assembly::from_toml_str(&text, "skewed.toml", &kinematics::Catalog::builtin()).unwrap();
+    assert_eq!(arm.ik_solver(), Solver::Analytic);
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let mut eight = 0;
+    for _ in 0..500 {
+        let q = random_q(&arm, &mut rng);
+        let target = arm.fk(&q);
+        let seed = random_q(&arm, &mut rng);
+        let res = arm.ik(&target, &seed);
+        assert_eq!(res.solver, Solver::Analytic);
+        assert!(res.unreachable.is_none(), "{q:?}: {:?}", res.unreachable);
+        eight += usize::from(res.solutions.len() == 8);
+        assert!(res
+            .solutions
+            .iter()
+            .any(|s| s.q.iter().zip(&q).all(|(a, b)| {
+                let d = (a - b).rem_euclid(2.0 * PI);
+                d.min(2.0 * PI - d) < 1e-6
+            })));
+        let mut last = -1.0;
+        for s in &res.solutions {
+            let x = arm.fk(&s.q);
+            assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
+            assert!(x.rotation.angle_to(&target.rotation) < 1e-6);
+            let d: f64 = s.q.iter().zip(&seed).map(|(a, b)| (a - b) * (a - b)).sum();
+            assert!(d >= last);
+            last = d;
+        }
+    }
+    assert!(eight > 250, "only {eight} poses gave 8 solutions");
+}
+
 proptest::proptest! {
     #[test]
     fn every_analytic_solution_round_trips_through_fk(
