@@ -435,12 +435,12 @@ impl<'a> FkCheck<'a> {
         }
     }
 
-    /// Position and orientation error of the flange at `q` against the
-    /// target. `sc` holds `(sin, cos)` of `q` for the joints from `split`
-    /// on (computed by the caller for every candidate first, see
-    /// [`Assembly::ik_analytic_into`]).
+    /// The target in the frame `A` after `q`'s shared joints (and the
+    /// next joint's fixed transform): `Aᵀ·tr·tool_rᵀ` and `Aᵀ·(tp − a)`.
+    /// The frames of the joints `q` shares with the last call's are
+    /// reused.
     #[inline]
-    fn check(&mut self, q: &[f64], sc: &[(f64, f64); MAX_JOINTS]) -> (f64, f64) {
+    fn shared(&mut self, q: &[f64]) -> (Cols, Vector3<f64>) {
         let chain = &self.asm.chain;
         let k = self.split;
         let mut start = 0;
@@ -469,6 +469,23 @@ impl<'a> FkCheck<'a> {
             self.m = columns(&(a.transpose() * self.trt));
             self.tl = a.transpose() * (self.tp - p);
         }
+        (self.m, self.tl)
+    }
+
+    /// Position and orientation error of the flange at `q` against the
+    /// target as [`FkCheck::shared`] gave it for `q`'s shared joints
+    /// (`m`, `tl`). `sc` holds `(sin, cos)` of `q` for the joints from
+    /// `split` on (computed by the caller for every candidate first, see
+    /// [`Assembly::ik_analytic_into`]).
+    #[inline]
+    fn rest(
+        &self,
+        q: &[f64],
+        sc: &[(f64, f64); MAX_JOINTS],
+        (m, tl): &(Cols, Vector3<f64>),
+    ) -> (f64, f64) {
+        let chain = &self.asm.chain;
+        let k = self.split;
         let (mut r, mut p) = (IDENTITY, Vector3::zeros());
         if let Some(next) = chain.get(k) {
             // The next joint's motion from the identity.
@@ -487,13 +504,13 @@ impl<'a> FkCheck<'a> {
         // The tool's offset; its rotation is in `m` already.
         self.asm.tool.offset_cols(&r, &mut p);
         (
-            (self.tl - p).norm(),
-            angle_between(&r, &self.m, || {
+            (tl - p).norm(),
+            angle_between(&r, m, || {
                 pose_error(
                     &Matrix3::from_columns(&r),
                     &p,
-                    &Matrix3::from_columns(&self.m),
-                    &self.tl,
+                    &Matrix3::from_columns(m),
+                    tl,
                 )
                 .1
             }),
@@ -643,10 +660,20 @@ impl Assembly {
                 sc[i] = crate::trig::sin_cos(q[i]);
             }
         }
+        // The target in the frame after each candidate's shared joints,
+        // once per arm configuration, then every candidate's own joints:
+        // two passes, so that the arm configurations' chains overlap, and
+        // then the candidates'.
+        let mut shared = [(IDENTITY, Vector3::zeros()); 8];
+        for k in 0..cands.len() {
+            if finite[k] {
+                shared[k] = fk.shared(&qs[k][..n]);
+            }
+        }
         let mut errors = [(f64::INFINITY, f64::INFINITY); 8];
         for k in 0..cands.len() {
             if finite[k] {
-                errors[k] = fk.check(&qs[k][..n], &sc[k]);
+                errors[k] = fk.rest(&qs[k][..n], &sc[k], &shared[k]);
             }
         }
         let mut count = 0;
