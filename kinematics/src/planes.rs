@@ -70,6 +70,8 @@ pub(crate) struct SphericalWrist {
     d: f64,
     /// Sign of joint 3's axis against joint 2's.
     s12: f64,
+    /// `h2·h1`, the shoulder's tilt against the base axis.
+    h10: f64,
     /// A unit vector across the flange roll axis.
     u: UnitAxis,
     /// The elbow triangle's fixed part (subproblem 3 on joint 3), if the
@@ -270,6 +272,7 @@ impl SphericalWrist {
             home_identity: r_home == Matrix3::identity(),
             d: h[1].dot(&(p12 + p23 + p34)),
             s12: h[2].dot(&h[1]).signum(),
+            h10: h[1].dot(&h[0]),
             u: UnitAxis::new(across(&h[5])),
             elbow,
             wrist: Wrist {
@@ -306,9 +309,10 @@ impl SphericalWrist {
         let (t6, u6) = (ax[5].through(&rt), self.u.through(&rt));
         // Plane 1's attitude about the base: the wrist centre must lie in
         // the plane the parallel joints move in (subproblem 4).
-        let pp = p16 - h[0] * h[0].dot(&p16);
-        let (phi0, r0) = phase(h[1].dot(&pp), h[1].dot(&h[0].cross(&p16)));
-        let c0 = self.d - h[1].dot(&h[0]) * h[0].dot(&p16);
+        let h0p = ax[0].dot(&p16);
+        let pp = p16 - h[0] * h0p;
+        let (phi0, r0) = phase(ax[1].dot(&pp), ax[1].dot(&h[0].cross(&p16)));
+        let c0 = self.d - self.h10 * h0p;
         let (t0s, k0) = trig_sc(r0, phi0, c0).unwrap_or_else(|| {
             // Wrist centre on the base axis: keep the seed's base angle.
             let (s, c) = crate::trig::sin_cos(-seed[0]);
