@@ -633,21 +633,33 @@ impl Assembly {
         // Bit i: joint i inside its limits (the fold knows).
         let mut inside = [0u32; 8];
         let mut finite = [false; 8];
+        // The limits once, out of the joints' records.
+        let mut limits = [(0.0, 0.0); MAX_JOINTS];
+        for (l, j) in limits.iter_mut().zip(self.joints()) {
+            *l = (j.lower, j.upper);
+        }
         for (k, c) in cands.iter().enumerate() {
+            // The limit bits and the folded angles are gathered in locals
+            // and stored once: a read-modify-write of `inside[k]` per
+            // joint would chain every joint's fold through memory.
+            let mut bits = 0u32;
+            let mut q = [0.0; MAX_JOINTS];
             for i in 0..n {
                 // Candidates share their arm angles: an angle equal to the
                 // last candidate's folds the same.
                 if k > 0 && c[i].to_bits() == cands[k - 1][i].to_bits() {
-                    qs[k][i] = qs[k - 1][i];
-                    inside[k] |= inside[k - 1] & (1 << i);
+                    q[i] = qs[k - 1][i];
+                    bits |= inside[k - 1] & (1 << i);
                 } else {
-                    let j = &self.joints()[i];
-                    let (v, ins) = fold(c[i], seed[i], j.lower, j.upper);
+                    let (lo, hi) = limits[i];
+                    let (v, ins) = fold(c[i], seed[i], lo, hi);
                     // `+ 0.0` turns −0 into 0 for the printed tables.
-                    qs[k][i] = v + 0.0;
-                    inside[k] |= u32::from(ins) << i;
+                    q[i] = v + 0.0;
+                    bits |= u32::from(ins) << i;
                 }
             }
+            qs[k] = q;
+            inside[k] = bits;
             finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
         }
         // The sines and cosines the checks need beyond the shared joints.
