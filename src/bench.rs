@@ -338,7 +338,8 @@ async fn wait_state(c: &Client, state: &str, within: Duration) -> anyhow::Result
 }
 
 /// Waits for `enabled`; after a stop (the design's watchdogs on a shared
-/// machine) recovers as an operator would, so one stop does not end the bench.
+/// machine) recovers as an operator would, so one stop does not end the
+/// bench: up to three tries, as a stop can come again during the enable.
 async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
     if wait_state(c, "enabled", Duration::from_secs(10))
         .await
@@ -346,13 +347,23 @@ async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
     {
         return Ok(());
     }
-    let state = c.with(|s| s.telemetry.as_ref().map(|t| t["state"].clone()));
-    eprintln!("bench: recovering from {state:?} to go on");
-    let _ = request(c, "estop_release", json!({})).await;
-    let _ = request(c, "reset", json!({})).await;
-    wait_state(c, "disabled", Duration::from_secs(10)).await?;
-    request(c, "enable", json!({})).await?;
-    wait_state(c, "enabled", Duration::from_secs(15)).await
+    let mut last = None;
+    for _ in 0..3 {
+        let state = c.with(|s| s.telemetry.as_ref().map(|t| t["state"].clone()));
+        eprintln!("bench: recovering from {state:?} to go on");
+        let _ = request(c, "estop_release", json!({})).await;
+        let _ = request(c, "reset", json!({})).await;
+        let tried = async {
+            wait_state(c, "disabled", Duration::from_secs(10)).await?;
+            request(c, "enable", json!({})).await?;
+            wait_state(c, "enabled", Duration::from_secs(15)).await
+        };
+        match tried.await {
+            Ok(()) => return Ok(()),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.expect("three tries").context("the arm could not be enabled again in three tries"))
 }
 
 /// Moves the arm back and forth between two poses for `secs`; the stops seen
@@ -389,10 +400,7 @@ async fn shuttle(c: &Client, secs: f64) -> anyhow::Result<Vec<String>> {
                 t0.elapsed().as_secs_f64(),
                 t["faults"]
             ));
-            request(c, "reset", json!({})).await?;
-            wait_state(c, "disabled", Duration::from_secs(10)).await?;
-            request(c, "enable", json!({})).await?;
-            wait_state(c, "enabled", Duration::from_secs(15)).await?;
+            ensure_enabled(c).await?;
         }
     }
     Ok(stops)
@@ -473,8 +481,9 @@ async fn system_rows(
     );
 
     // Enabled and moving back and forth for the run.
-    request(&c, "enable", json!({})).await?;
-    wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+    // A stop during the enable (see the safety row) is recovered from.
+    let _ = request(&c, "enable", json!({})).await;
+    ensure_enabled(&c).await?;
     let m0 = get_text(&format!("{}/metrics", a.motion_http))?;
     let p0 = get_text(&format!("{}/metrics", a.master_http))?;
     let usage0: Vec<_> = stack
@@ -664,7 +673,11 @@ async fn system_rows(
         tokio::time::sleep(Duration::from_millis(50)).await;
         let before = last_rpdo(&seen, 1).map(|r| r.controlword);
         let t = Instant::now();
-        request(&c, "enable", json!({})).await?;
+        if request(&c, "enable", json!({})).await.is_err() {
+            // A stop during the enable (see the safety row): recover, try the next.
+            ensure_enabled(&c).await?;
+            continue;
+        }
         let changed = first_after(&seen, t, Duration::from_secs(2), |f| {
             f.can_id & 0x7FF == 0x201
                 && proto::canopen::Rpdo1::decode(f).is_ok_and(|r| Some(r.controlword) != before)
@@ -712,7 +725,8 @@ async fn system_rows(
         request(&c, "estop_release", json!({})).await?;
         request(&c, "reset", json!({})).await?;
         wait_state(&c, "disabled", Duration::from_secs(10)).await?;
-        request(&c, "enable", json!({})).await?;
+        // A stop during the enable (see the safety row) is recovered from.
+        let _ = request(&c, "enable", json!({})).await;
         ensure_enabled(&c).await?;
     }
     latency_row(
@@ -975,8 +989,9 @@ async fn one_ms_rows(
         Hello::Refused(e) => bail!("master-pc refused the bench: {e}"),
     };
     wait_state(&c, "disabled", Duration::from_secs(20)).await?;
-    request(&c, "enable", json!({})).await?;
-    wait_state(&c, "enabled", Duration::from_secs(15)).await?;
+    // A stop during the enable (see the safety row) is recovered from.
+    let _ = request(&c, "enable", json!({})).await;
+    ensure_enabled(&c).await?;
     let m0 = get_text(&format!("{}/metrics", a.motion_http))?;
     let p0 = get_text(&format!("{}/metrics", a.master_http))?;
     let t0 = Instant::now();
