@@ -363,7 +363,9 @@ async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
             Err(e) => last = Some(e),
         }
     }
-    Err(last.expect("three tries").context("the arm could not be enabled again in three tries"))
+    Err(last
+        .expect("three tries")
+        .context("the arm could not be enabled again in three tries"))
 }
 
 /// Moves the arm back and forth between two poses for `secs`; the stops seen
