@@ -291,12 +291,21 @@ fn force_mode_holds_20_n_on_a_20_kn_per_m_table_for_5_s() {
                 break;
             }
         }
-        assert!(
-            Instant::now() < deadline,
-            "the contact force did not settle in 20 s: last {:?}; {:?}",
-            &trace[trace.len().saturating_sub(10)..],
-            link.events
-        );
+        if Instant::now() >= deadline {
+            // What the master shows now, and how far the flange went.
+            let t = link.wait_telemetry(Duration::from_secs(2), |_| true);
+            panic!(
+                "the contact force did not settle in 20 s: last {:?}; the flange at z {:.4} m (the table at {table_z:.4}, it started at {:.4}); master: state {}, force {}, faults {}; events {:?}; {}",
+                &trace[trace.len().saturating_sub(5)..],
+                p[2],
+                above[2],
+                t["state"],
+                t["force"],
+                t["faults"],
+                link.events,
+                System::log_problems(32, 15)
+            );
+        }
         std::thread::sleep(Duration::from_millis(10));
     }
     let ts = settle_time(&trace, 20.0, band).expect("settled");

@@ -12,7 +12,7 @@ use proto::modbus::{to_micro, CommandWord, Feedback, Setpoints, MAX_JOINTS};
 use serde_json::{json, Value};
 
 use crate::cartesian::{LineMotion, LinePlan};
-use crate::collision::{CollisionDetector, Verdict};
+use crate::collision::{CollisionDetector, Unreliable, Verdict};
 use crate::force_mode::{ForceSnapshot, ModeRequest, Modes};
 use crate::jog::{self, JogMotion};
 use crate::planner::{Finish, Planner, Setpoint};
@@ -419,8 +419,18 @@ impl Controller {
             // In hand guiding and force control the external torque is the
             // guiding hand or the regulated contact: the modes' force
             // ceilings and speed caps stand in for the collision stop there.
+            // Their estimate (`update_model_estimate`) has no time base, so
+            // samples displaced in time (a stalled service) do not make it
+            // unreliable either; stale feedback (a drive's readings frozen
+            // while it moves) still stops the arm.
             let guided = self.modes.is_active();
-            let hit = hit.filter(|v| !(guided && matches!(v, Verdict::Collision(_))));
+            let hit = hit.filter(|v| {
+                !(guided
+                    && matches!(
+                        v,
+                        Verdict::Collision(_) | Verdict::Unreliable(Unreliable::Displaced)
+                    ))
+            });
             match hit.filter(|_| position_mode) {
                 Some(Verdict::Collision(c)) => {
                     self.supervisor.protective_stop(Cause::Collision {
@@ -1176,6 +1186,42 @@ mod tests {
         assert_eq!(sp.mode, 0);
         assert!(!sp.command.has(CommandWord::ENABLE));
         assert!(c.snapshot().link_up);
+    }
+
+    #[test]
+    fn samples_displaced_in_time_stop_position_control_but_not_a_mode() {
+        use crate::force_mode::parse;
+        use proto::hmi::{ControlMode, SetMode};
+        let q = [0.0, -0.305_67, 0.632_32, 0.0, 2.814_95, 0.0];
+        // Every block sampled half a millisecond off its cycle, one way and
+        // the other: the observer cannot use them, the modes' estimate can.
+        let run = |c: &mut Controller| {
+            for k in 0..200 {
+                let mut p = q;
+                for v in &mut p {
+                    *v += if k % 2 == 0 { 5e-4 } else { -5e-4 };
+                }
+                let sp = *c.setpoints();
+                c.update(
+                    LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &p)),
+                    DT,
+                );
+            }
+        };
+        let mut c = enabled_at(&q);
+        run(&mut c);
+        assert_eq!(c.state(), OperatorState::ProtectiveStop, "position control");
+        let mut c = enabled_at(&q);
+        c.command(ControlOp::SetMode(
+            parse(&SetMode {
+                mode: ControlMode::HandGuide,
+                params: Value::Null,
+            })
+            .unwrap(),
+        ))
+        .unwrap();
+        run(&mut c);
+        assert_eq!(c.state(), OperatorState::HandGuiding);
     }
 
     #[test]

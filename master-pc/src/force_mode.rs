@@ -17,7 +17,7 @@
 //! at most 0.25 m/s, ISO 10218's reduced speed), the estimated force and
 //! moment have ceilings (`max_force_n`, `max_torque_nm`) over which the
 //! arm makes a protective stop, the joint speed and position limits hold,
-//! and the estimate's own health check (stale or displaced feedback) still
+//! and the feedback's health check (a drive's readings frozen while it moves) still
 //! stops the arm. `stop`, `estop`, every stop and fault and a lost link end
 //! the mode; nothing resumes by itself.
 
