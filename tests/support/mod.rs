@@ -69,8 +69,8 @@ impl System {
             // with them. These tests run four services beside Chromium on a
             // shared two-core VM whose vCPUs stall for tens of milliseconds
             // under load (seen: the drives' 20 ms watchdog tripping mid-test),
-            // which is not what they test: they allow 25 cycles (50 ms) and
-            // 100 ms unless the caller sets the variables. Likewise the
+            // which is not what they test: they allow what tests/relaxed.env
+            // says unless the caller sets the variables. Likewise the
             // collision stop: joint 2's estimate still spikes in free motion
             // on this VM (16–69 N·m seen near full stretch, open in the master
             // issue), so the tests not about collisions run without it;
