@@ -575,6 +575,26 @@ mod tests {
         Assembly::from_toml_str(&text, "skewed.toml", &crate::Catalog::builtin()).unwrap()
     }
 
+    /// The `k`th of a fixed spread of configurations, and the candidates
+    /// `one` and `other` give for its pose (the same number of them).
+    fn both(
+        arm: &Assembly,
+        one: &SphericalWrist,
+        other: &SphericalWrist,
+        k: usize,
+    ) -> (Vec<f64>, Candidates, Candidates) {
+        let q: Vec<f64> = (0..6)
+            .map(|i| ((k * 7 + i * 13) as f64 * 0.37).sin() * 3.0)
+            .collect();
+        let (r, p) = arm.fk_parts(&q);
+        let seed = [0.1; 6];
+        let (mut a, mut b) = (Candidates::new(), Candidates::new());
+        one.solve(&r, &p, &seed, &mut a);
+        other.solve(&r, &p, &seed, &mut b);
+        assert_eq!(a.len, b.len, "{q:?}");
+        (q, a, b)
+    }
+
     #[test]
     fn coordinate_axes_are_recognised_and_turn_as_the_general_ones() {
         use crate::subproblems::Shape;
@@ -592,15 +612,7 @@ mod tests {
             assert_eq!(count, general_axes, "{shapes:?}");
             let slow = fast.general();
             for k in 0..500 {
-                let q: Vec<f64> = (0..6)
-                    .map(|i| ((k * 7 + i * 13) as f64 * 0.37).sin() * 3.0)
-                    .collect();
-                let (r, p) = arm.fk_parts(&q);
-                let seed = [0.1; 6];
-                let (mut a, mut b) = (Candidates::new(), Candidates::new());
-                fast.solve(&r, &p, &seed, &mut a);
-                slow.solve(&r, &p, &seed, &mut b);
-                assert_eq!(a.len, b.len, "{q:?}");
+                let (q, a, b) = both(&arm, &fast, &slow, k);
                 assert!(a.len > 0, "{q:?}");
                 for (c, d) in a.as_slice().iter().zip(b.as_slice()) {
                     assert!((0..6).all(|i| same(c[i], d[i])), "{c:?} {d:?} for {q:?}");
@@ -622,15 +634,7 @@ mod tests {
         };
         let mut flips = 0;
         for k in 0..500 {
-            let q: Vec<f64> = (0..6)
-                .map(|i| ((k * 7 + i * 13) as f64 * 0.37).sin() * 3.0)
-                .collect();
-            let (r, p) = arm.fk_parts(&q);
-            let seed = [0.1; 6];
-            let (mut a, mut b) = (Candidates::new(), Candidates::new());
-            fast.solve(&r, &p, &seed, &mut a);
-            solved.solve(&r, &p, &seed, &mut b);
-            assert_eq!(a.len, b.len, "{q:?}");
+            let (q, a, b) = both(&arm, &fast, &solved, k);
             for c in a.as_slice() {
                 assert!(
                     b.as_slice()

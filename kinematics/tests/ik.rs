@@ -14,6 +14,30 @@ fn random_q(arm: &Assembly, rng: &mut ChaCha8Rng) -> Vec<f64> {
         .collect()
 }
 
+/// The generating configuration `q` is among `solutions`, each solution's
+/// FK is `target`, and they come nearest `seed` first.
+fn assert_solves(
+    arm: &Assembly,
+    solutions: &[kinematics::IkSolution],
+    q: &[f64],
+    target: &nalgebra::Isometry3<f64>,
+    seed: &[f64],
+) {
+    assert!(solutions.iter().any(|s| s.q.iter().zip(q).all(|(a, b)| {
+        let d = (a - b).rem_euclid(2.0 * PI);
+        d.min(2.0 * PI - d) < 1e-6
+    })));
+    let mut last = -1.0;
+    for s in solutions {
+        let x = arm.fk(&s.q);
+        assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
+        assert!(x.rotation.angle_to(&target.rotation) < 1e-6);
+        let d: f64 = s.q.iter().zip(seed).map(|(a, b)| (a - b) * (a - b)).sum();
+        assert!(d >= last);
+        last = d;
+    }
+}
+
 #[test]
 fn paper_arm_returns_every_solution_verified_and_ordered() {
     let arm = Assembly::builtin("paper-6dof").unwrap();
@@ -31,24 +55,10 @@ fn paper_arm_returns_every_solution_verified_and_ordered() {
         if res.solutions.len() == 8 {
             eight += 1;
         }
-        // The generating configuration is one of them.
-        assert!(res
-            .solutions
-            .iter()
-            .any(|s| s.q.iter().zip(&q).all(|(a, b)| {
-                let d = (a - b).rem_euclid(2.0 * PI);
-                d.min(2.0 * PI - d) < 1e-6
-            })));
-        let mut last = -1.0;
+        assert_solves(&arm, &res.solutions, &q, &target, &seed);
         for s in &res.solutions {
-            let x = arm.fk(&s.q);
-            assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
-            assert!(x.rotation.angle_to(&target.rotation) < 1e-6);
             assert!(s.q.iter().all(|v| v.is_finite()));
             assert!(s.within_limits);
-            let d: f64 = s.q.iter().zip(&seed).map(|(a, b)| (a - b) * (a - b)).sum();
-            assert!(d >= last);
-            last = d;
         }
     }
     assert!(eight > 1000, "only {eight} poses gave 8 solutions");
@@ -249,22 +259,7 @@ fn arms_with_skewed_axes_are_solved_in_closed_form_too() {
         assert_eq!(res.solver, Solver::Analytic);
         assert!(res.unreachable.is_none(), "{q:?}: {:?}", res.unreachable);
         eight += usize::from(res.solutions.len() == 8);
-        assert!(res
-            .solutions
-            .iter()
-            .any(|s| s.q.iter().zip(&q).all(|(a, b)| {
-                let d = (a - b).rem_euclid(2.0 * PI);
-                d.min(2.0 * PI - d) < 1e-6
-            })));
-        let mut last = -1.0;
-        for s in &res.solutions {
-            let x = arm.fk(&s.q);
-            assert!((x.translation.vector - target.translation.vector).norm() < 1e-9);
-            assert!(x.rotation.angle_to(&target.rotation) < 1e-6);
-            let d: f64 = s.q.iter().zip(&seed).map(|(a, b)| (a - b) * (a - b)).sum();
-            assert!(d >= last);
-            last = d;
-        }
+        assert_solves(&arm, &res.solutions, &q, &target, &seed);
     }
     assert!(eight > 250, "only {eight} poses gave 8 solutions");
 }
