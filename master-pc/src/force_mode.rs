@@ -42,6 +42,9 @@ pub const MAX_MODE_SPEED_M_S: f64 = 0.25;
 /// for a cycle on a loaded machine) moves the virtual mass next to nothing,
 /// while a hand's push, rising over a tenth of a second, passes.
 pub const GUIDE_FILTER_S: f64 = 0.03;
+/// Steps in a row the wrench must be over a mode's force or moment ceiling
+/// for its protective stop (6 ms at the 2 ms cycle).
+pub const CEILING_STEPS: u8 = 3;
 /// Residual of the cycle's IK beyond which the mode's pose counts as lost, m (rad).
 const LOST_TOLERANCE: f64 = 1e-5;
 
@@ -445,6 +448,8 @@ pub struct Modes {
     tool_z: Vector3<f64>,
     /// The wrench low-passed for hand guiding.
     guide_wrench: Vector6<f64>,
+    /// Steps in a row the wrench has been over a ceiling.
+    over_ceiling: u8,
 }
 
 impl Default for Modes {
@@ -502,6 +507,7 @@ impl Modes {
             wrench: Vector6::zeros(),
             tool_z: Vector3::z(),
             guide_wrench: Vector6::zeros(),
+            over_ceiling: 0,
         }
     }
 
@@ -563,6 +569,7 @@ impl Modes {
     /// Starts `req` (not `Position`) from the setpoint `from`.
     pub fn begin(&mut self, a: &Assembly, req: &ModeRequest, from: &Setpoint) {
         let n = a.dof();
+        self.over_ceiling = 0;
         let pose = Pose::at(a, &from.q[..n]);
         self.active = match *req {
             ModeRequest::Position => None,
@@ -618,9 +625,18 @@ impl Modes {
             Some(Active::HandGuide(h)) => (h.params.max_force_n, h.params.max_torque_nm),
             Some(Active::Force(c)) => (c.params.max_force_n, c.params.max_torque_nm),
         };
-        if let Err(e) = ceilings(&force, &moment, limits.0, limits.1) {
-            out.dq[..n].fill(0.0);
-            return Err(e);
+        // Over a ceiling on CEILING_STEPS steps in a row, as the collision
+        // stop confirms a crossing: one disturbed sample (a stalled service
+        // on a loaded host) is no overload, a real one lasts.
+        match ceilings(&force, &moment, limits.0, limits.1) {
+            Err(e) => {
+                self.over_ceiling = self.over_ceiling.saturating_add(1);
+                if self.over_ceiling >= CEILING_STEPS {
+                    out.dq[..n].fill(0.0);
+                    return Err(e);
+                }
+            }
+            Ok(()) => self.over_ceiling = 0,
         }
         let result = match &mut self.active {
             None => return Ok(()),
@@ -907,14 +923,27 @@ mod tests {
         assert!(d.y > 0.12 && d.y < 0.2, "{d}");
         assert!(d.x.abs() < 1e-3 && d.z.abs() < 1e-3, "{d}");
         assert!(out.dq[..6].iter().all(|v| v.abs() < 1e-3), "{:?}", out.dq);
-        // A push over the ceiling stops the arm.
-        let tau = tau_of(&a, &out.q, Vector6::new(200.0, 0.0, 0.0, 0.0, 0.0, 0.0));
-        m.estimate(&a, &out.q, &tau, true, DT);
-        let e = m.step(&a, DT, &mut out).unwrap_err();
-        assert!(
-            e.is_stop() && matches!(e, ModeEnd::ForceLimit { .. }),
-            "{e:?}"
-        );
+        // One step over the ceiling (a disturbed sample) is no overload;
+        // a push that stays over it stops the arm on its third step.
+        let over = tau_of(&a, &out.q, Vector6::new(200.0, 0.0, 0.0, 0.0, 0.0, 0.0));
+        let none = tau_of(&a, &out.q, Vector6::zeros());
+        m.estimate(&a, &out.q, &over, true, DT);
+        m.step(&a, DT, &mut out).expect("one step over the ceiling");
+        m.estimate(&a, &out.q, &none, true, DT);
+        m.step(&a, DT, &mut out).expect("back under it");
+        for k in 1..=CEILING_STEPS {
+            m.estimate(&a, &out.q, &over, true, DT);
+            let r = m.step(&a, DT, &mut out);
+            if k < CEILING_STEPS {
+                r.expect("not yet an overload");
+            } else {
+                let e = r.unwrap_err();
+                assert!(
+                    e.is_stop() && matches!(e, ModeEnd::ForceLimit { .. }),
+                    "{e:?}"
+                );
+            }
+        }
     }
 
     #[test]
