@@ -144,6 +144,23 @@ def enable(master, plant):
     raise RuntimeError("could not enable the arm")
 
 
+def freeze_until_braked(master, plant, pid):
+    """Enables the arm, stops process `pid` (SIGSTOP) until every brake is on
+    and 50 ms more, then continues it. (freeze time, brakes-on time), or None
+    when the arm had stopped by itself before the freeze."""
+    enable(master, plant)
+    if any(plant.brakes()):
+        return None
+    t0 = time.time()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        t_brake = plant.wait_brakes(True)
+        time.sleep(0.05)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    return t0, t_brake
+
+
 def ms(x):
     return f"{x * 1000:.1f}"
 
@@ -196,18 +213,12 @@ def main():
         skipped = 0
         for rep in range(a.reps):
             # 1. The drives lose SYNC, RPDO1 and the master's heartbeat.
-            enable(master, plant)
-            if any(plant.brakes()):
+            frozen = freeze_until_braked(master, plant, pids["motion-ctrl"])
+            if frozen is None:
                 print(f"rep {rep}: the arm stopped by itself before the freeze; left out")
                 skipped += 1
                 continue
-            t0 = time.time()
-            os.kill(pids["motion-ctrl"], signal.SIGSTOP)
-            try:
-                t_brake = plant.wait_brakes(True)
-                time.sleep(0.05)
-            finally:
-                os.kill(pids["motion-ctrl"], signal.SIGCONT)
+            t0, t_brake = frozen
             syncs = [f[0] for f in bus.before(t0 + 0.05) if f[1] == 0x080]
             last_sync = max(syncs)
             emcy = {}
@@ -223,18 +234,12 @@ def main():
             bus.clear()
             time.sleep(1.0)
             # 2. The master's sequence freezes.
-            enable(master, plant)
-            if any(plant.brakes()):
+            frozen = freeze_until_braked(master, plant, pids["master-pc"])
+            if frozen is None:
                 print(f"rep {rep}: the arm stopped by itself before the freeze; left out")
                 skipped += 1
                 continue
-            t0 = time.time()
-            os.kill(pids["master-pc"], signal.SIGSTOP)
-            try:
-                t_brake = plant.wait_brakes(True)
-                time.sleep(0.05)
-            finally:
-                os.kill(pids["master-pc"], signal.SIGCONT)
+            t0, t_brake = frozen
             first_qs, first_qsa = {}, {}
             for t, cid, data in bus.since(t0):
                 if 0x201 <= cid <= 0x206 and len(data) == 6 and struct.unpack("<H", data[:2])[0] == 0x0002:
