@@ -6,6 +6,7 @@ mod kin_cli;
 mod ports;
 mod relaxed;
 mod scenario;
+mod sched;
 mod up;
 
 use std::future::Future;

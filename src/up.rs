@@ -114,14 +114,7 @@ impl Launcher {
         let exe = std::env::current_exe().context("cannot find the modarm executable")?;
         // The cycles of the services are soft real-time: give them the CPU before
         // anything else on the machine.
-        let allowed = |program: &str, flags: &[String]| {
-            Command::new(program)
-                .args(flags)
-                .arg("true")
-                .stderr(Stdio::null())
-                .status()
-                .is_ok_and(|s| s.success())
-        };
+        let allowed = crate::sched::allowed::<String>;
         let rt = ["-f".to_string(), args.rt_priority.to_string()];
         let nice = ["-n".to_string(), args.nice.to_string()];
         let realtime = args.rt_priority > 0 && allowed("chrt", &rt);

@@ -51,14 +51,7 @@ impl Service {
         // As `modarm up` starts them: the cyclic services at real-time
         // priority where the machine allows it (else niced, else as they
         // are), so that a busy machine stalls the test's Python, not the bus.
-        let allowed = |program: &str, flags: &[&str]| {
-            Command::new(program)
-                .args(flags)
-                .arg("true")
-                .stderr(Stdio::null())
-                .status()
-                .is_ok_and(|s| s.success())
-        };
+        let allowed = sched::allowed::<&str>;
         let mut command = if allowed("chrt", &["-f", "20"]) {
             let mut c = Command::new("chrt");
             c.args(["-f", "20"]).arg(env!("CARGO_BIN_EXE_modarm"));
@@ -124,6 +117,8 @@ impl Drop for Service {
 
 #[path = "../src/ports.rs"]
 mod ports;
+#[path = "../src/sched.rs"]
+mod sched;
 
 /// Runs a script of tests/python with `args`; panics with its output unless it succeeds.
 fn run_script(py: &PathBuf, script: &str, args: &[&str]) -> String {
