@@ -64,8 +64,10 @@ pub struct NodeInput {
 pub struct CycleInput {
     /// The master's setpoints as last written over Modbus.
     pub setpoints: Setpoints,
-    /// How long ago the master wrote them, µs; `None` if it never did.
-    pub setpoint_age_us: Option<u32>,
+    /// How long ago the master wrote them, µs, from the master's sample clock
+    /// (negative: this read comes before the instant the clock puts them at,
+    /// an early arrival); `None` if it never did.
+    pub setpoint_age_us: Option<i32>,
     /// Where the boot stands.
     pub boot: BootPhase,
     /// Nodes that answered the boot.
@@ -196,7 +198,7 @@ impl Cycle {
     }
 
     /// The same cycle, limiting each joint to `limits` and extrapolating the
-    /// master's setpoints by at most one master period of `master_period_us`.
+    /// master's setpoints by at most two master periods of `master_period_us`.
     pub fn with_limits(mut self, limits: [JointLimits; MAX_JOINTS], master_period_us: u32) -> Self {
         self.interpolator = Interpolator::new(
             f64::from(self.period_us) * 1e-6,
@@ -814,11 +816,11 @@ mod tests {
         r.step();
         let want = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.0005);
         assert!((r.out.rpdo[0].target_position - want).abs() <= 1);
-        // A setpoint that stopped coming is extrapolated one master period at most, then held.
+        // A setpoint that stopped coming is extrapolated two master periods at most, then held.
         r.input.setpoint_age_us = Some(10_000);
         r.step();
         r.step();
-        let held = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.002);
+        let held = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.004);
         assert!((r.out.rpdo[0].target_position - held).abs() <= 1);
         assert_eq!(r.cycle.limited_events(), 0);
     }

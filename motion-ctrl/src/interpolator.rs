@@ -2,9 +2,11 @@
 //!
 //! The master writes a target position and a velocity feed-forward every
 //! master cycle, out of phase with the bus. Each bus cycle the target is
-//! extrapolated by the feed-forward over the setpoint's age, never by more
-//! than one master period, so a late or missing setpoint holds rather than
-//! runs away. The result then passes a speed and acceleration limit that
+//! extrapolated by the feed-forward over the setpoint's age on the master's
+//! sample clock, back as well as forward (a setpoint that arrived before the
+//! instant the clock puts it at), never by more than two master periods, so
+//! a setpoint one period late is still followed smoothly and a missing one
+//! holds rather than runs away. The result then passes a speed and acceleration limit that
 //! plans its braking, so a jump in the master's target becomes a ramp that
 //! arrives without overshoot; each time the limit starts to act it is counted.
 //! This is safety in depth: the drives limit again.
@@ -51,7 +53,13 @@ struct Track {
 pub struct Interpolator {
     /// Bus cycle, s.
     dt: f64,
-    /// Longest extrapolation, s: one master period.
+    /// The master's period, s: an age down to minus this is an early arrival.
+    master_period: f64,
+    /// Longest extrapolation, s: two master periods. With one, the phase of
+    /// the master's cycle to the bus's could put its setpoints' arrivals
+    /// around the bus read, and every one that arrived just after it left
+    /// the read with a setpoint over the horizon: a standing goal for a
+    /// cycle, a stutter of the drives at their acceleration limit.
     horizon: f64,
     /// Per joint limits.
     limits: [JointLimits; MAX_JOINTS],
@@ -66,7 +74,8 @@ impl Interpolator {
     pub fn new(bus_period_s: f64, master_period_s: f64, limits: [JointLimits; MAX_JOINTS]) -> Self {
         Self {
             dt: bus_period_s.max(1e-6),
-            horizon: master_period_s.max(0.0),
+            master_period: master_period_s.max(0.0),
+            horizon: 2.0 * master_period_s.max(0.0),
             limits,
             tracks: [Track::default(); MAX_JOINTS],
             limited_events: 0,
@@ -132,7 +141,7 @@ impl Interpolator {
             return track.position;
         }
         let feed_forward = feed_forward.clamp(-vmax, vmax);
-        let age = age_s.clamp(0.0, self.horizon);
+        let age = age_s.clamp(-self.master_period, self.horizon);
         let goal = target + feed_forward * age;
         // Past the horizon the goal stands still.
         let v_goal = if age_s < self.horizon {
@@ -256,16 +265,18 @@ mod tests {
     }
 
     #[test]
-    fn extrapolation_stops_after_one_master_period() {
+    fn extrapolation_stops_after_two_master_periods() {
         let mut ip = Interpolator::new(DT, DT, limits(2.0, 1e6));
         ip.reset(0, 1.0);
         assert!((ip.step(0, 1.0, 0.5, 0.001) - 1.0005).abs() < 1e-12);
-        // The master fell silent: however old its setpoint, it moves at most one period on.
+        // An early arrival: the goal is back along the feed-forward.
+        assert!((ip.step(0, 1.0, 0.5, -0.001) - 0.9995).abs() < 1e-12);
+        // The master fell silent: however old its setpoint, it moves at most two periods on.
         let mut last = 0.0;
         for age_ms in [2, 4, 6, 50, 1000] {
             last = ip.step(0, 1.0, 0.5, age_ms as f64 * 1e-3);
         }
-        assert!((last - 1.001).abs() < 1e-12, "{last}");
+        assert!((last - 1.002).abs() < 1e-12, "{last}");
         assert_eq!(ip.limited_events(), 0);
     }
 
@@ -359,6 +370,73 @@ mod tests {
         ip.hold(0);
         assert_eq!(ip.position(0), rest);
         assert_eq!(ip.limited_events(), 1, "holding is no warning");
+    }
+
+    /// The master's setpoints of a smooth path, sampled every master period at
+    /// `phase_ns` before the bus cycles' grid and arriving `transit_ns` later
+    /// with the given jitter, stamped by a [`SampleClock`] and aged at each
+    /// bus read as motion-ctrl does. Returns the largest commanded
+    /// acceleration, rad/s², and the largest deviation from the path, rad.
+    fn chain(phase_ns: i64, transit_ns: i64, jitter_ns: &[i64]) -> (f64, f64) {
+        const PERIOD: i64 = 2_000_000;
+        let (amp, w) = (0.5, 1.0);
+        let x = |t: f64| amp * (1.0 - (w * t).cos());
+        let v = |t: f64| amp * w * (w * t).sin();
+        let mut ip = Interpolator::new(DT, DT, limits(2.0, 40.0));
+        ip.reset(0, 0.0);
+        let mut clock = SampleClock::default();
+        // The newest setpoint that has arrived: (sequence, target, feed-forward, stamp ns).
+        let mut latest: Option<(u16, f64, f64, u64)> = None;
+        let mut next = 0usize;
+        let (mut worst_a, mut worst_dev, mut prev) = (0.0f64, 0.0f64, (0.0, 0.0));
+        for k in 1..3000i64 {
+            let read = k * PERIOD;
+            // Every setpoint that arrived by this read, in order.
+            loop {
+                let sample = next as i64 * PERIOD - phase_ns;
+                let arrival = sample + transit_ns + jitter_ns[next % jitter_ns.len()];
+                if arrival > read {
+                    break;
+                }
+                let t = sample as f64 * 1e-9;
+                let stamp = clock.observe(next as u16, arrival.max(0) as u64, PERIOD as u64);
+                latest = Some((next as u16, x(t), v(t), stamp));
+                next += 1;
+            }
+            let Some((_, target, ff, stamp)) = latest else {
+                continue;
+            };
+            let age = (read - stamp as i64) as f64 * 1e-9;
+            let p = ip.step(0, target, ff, age);
+            let vel = (p - prev.0) / DT;
+            if k > 200 {
+                worst_a = worst_a.max(((vel - prev.1) / DT).abs());
+                worst_dev = worst_dev.max((p - x(read as f64 * 1e-9)).abs());
+            }
+            prev = (p, vel);
+        }
+        (worst_a, worst_dev)
+    }
+
+    #[test]
+    fn setpoints_arriving_around_the_bus_read_are_followed_smoothly() {
+        // The master's and the bus's 2 ms cycles run on one clock at a phase
+        // set at start-up. Whatever the phase, and with a setpoint now and then
+        // arriving just after the read it was meant for, the commanded motion
+        // follows the path (at most 0.5 rad/s²) with the sample clock's small
+        // noise (about 3.6 rad/s² here), not the stutter at the acceleration
+        // limit (40 rad/s²) that a horizon of one period and ages clamped at
+        // zero gave in three phases of ten: the torque discs read a stutter
+        // as an external force. The lag is the transit, 0.3 ms at 0.5 rad/s.
+        let jitter = [0, 150_000, -150_000, 300_000, -50_000, 100_000, -300_000];
+        for phase_us in (0..2000).step_by(100) {
+            let (a, dev) = chain(phase_us * 1000, 300_000, &jitter);
+            assert!(a < 5.0, "phase {phase_us} µs: commanded {a:.2} rad/s²");
+            assert!(
+                dev < 2e-4,
+                "phase {phase_us} µs: {dev:.2e} rad off the path"
+            );
+        }
     }
 
     #[test]

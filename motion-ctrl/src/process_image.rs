@@ -222,14 +222,17 @@ impl ProcessImage {
                 let at = self.setpoints_at_ns.load(Ordering::Relaxed);
                 input.setpoint_age_us = (at != 0).then(|| {
                     let at = self.origin + Duration::from_nanos(at - 1);
-                    now.saturating_duration_since(at)
-                        .as_micros()
-                        .min(u128::from(u32::MAX)) as u32
+                    let us = if now >= at {
+                        i128::try_from((now - at).as_micros()).unwrap_or(i128::MAX)
+                    } else {
+                        -i128::try_from((at - now).as_micros()).unwrap_or(i128::MAX)
+                    };
+                    us.clamp(i128::from(i32::MIN), i128::from(i32::MAX)) as i32
                 });
             }
             None => {
                 self.contended();
-                let period_us = self.timing.period().as_micros() as u32;
+                let period_us = i32::try_from(self.timing.period().as_micros()).unwrap_or(i32::MAX);
                 input.setpoint_age_us = input.setpoint_age_us.map(|a| a.saturating_add(period_us));
             }
         }
