@@ -268,12 +268,19 @@ pub struct Drive {
     pending: Option<Rpdo1>,
     /// Target position (0x607A), counts, clamped to the software limits.
     target: i32,
-    /// Target at the SYNC before, to interpolate between the two.
-    previous_target: i32,
-    /// Time of the last SYNC, for the watchdog and the interpolation period.
+    /// The interpolation segment CSP runs towards `target`.
+    segment: Segment,
+    /// Time of the last SYNC, for the watchdog.
     last_sync: Option<Micros>,
-    /// Measured SYNC period, µs, the interpolation time.
+    /// The SYNC period the drive is locked to, µs: the interpolation time.
     sync_period: Micros,
+    /// SYNC intervals in a row off `sync_period` by over a quarter.
+    period_outliers: u8,
+    /// The drive's cycle grid locked to the SYNCs: the instant, µs, it puts
+    /// the last SYNC at (arrivals jitter around it; a late one is not moved).
+    sync_grid: Option<f64>,
+    /// SYNCs in a row far off the grid.
+    grid_outliers: u8,
     /// Time of the last RPDO1, for the watchdog.
     last_rpdo: Option<Micros>,
     /// Time of the last master heartbeat, for the consumer.
@@ -355,9 +362,12 @@ impl Drive {
             controlword: 0,
             pending: None,
             target: 0,
-            previous_target: 0,
+            segment: Segment::hold(0.0),
             last_sync: None,
             sync_period: 2_000,
+            period_outliers: 0,
+            sync_grid: None,
+            grid_outliers: 0,
             last_rpdo: None,
             last_master_heartbeat: None,
             enabled_at: 0,
@@ -597,18 +607,26 @@ impl Drive {
     fn on_sync(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
         self.torque_mean = self.torque_window_mean();
         if let Some(last) = self.last_sync {
-            let period = now.saturating_sub(last);
-            if (100..=100_000).contains(&period) {
-                self.sync_period = period;
-            }
+            self.lock_period(now.saturating_sub(last));
         }
         self.last_sync = Some(now);
+        let grid = self.lock_grid(now);
         // CST: a target torque takes effect at the SYNC, as an RPDO's would.
         self.target_torque = self.torque_written;
         if let Some(r) = self.pending.take() {
             self.apply_controlword(r.controlword, now, out);
             if self.state == Cia402State::OperationEnabled && self.enabled_at != now {
                 self.set_target(r.target_position);
+                // On the drive's grid: from where the goal stood at this
+                // SYNC's instant there to the new target one period on,
+                // whenever the SYNC itself arrived.
+                let period = self.sync_period as f64;
+                self.segment = Segment {
+                    from: self.segment.at(grid, period),
+                    to: counts_to_rad(self.target),
+                    start: grid,
+                    end: grid + period,
+                };
             }
         }
         let node = self.spec.node;
@@ -636,6 +654,65 @@ impl Drive {
         }
     }
 
+    /// Follows the SYNC period as a drive's clock locked to the SYNC does:
+    /// an interval within a quarter of the locked period pulls it a
+    /// sixteenth of the way; one further off (a SYNC late after a stall of
+    /// the producer, and the one after it, early) is jitter and leaves it,
+    /// unless [`PERIOD_RELOCK`] come in a row (the master changed the cycle).
+    /// Interpolating over the last raw interval instead ran a whole segment
+    /// in the 0.7 ms left after a late SYNC: a kick of the motor that the
+    /// torque disc read as a 100 N·m spike.
+    fn lock_period(&mut self, interval: Micros) {
+        if !(100..=100_000).contains(&interval) {
+            return;
+        }
+        let locked = self.sync_period as i64;
+        let off = interval as i64 - locked;
+        if off.abs() * 4 <= locked {
+            self.sync_period = (locked + off / 16) as Micros;
+            self.period_outliers = 0;
+        } else {
+            self.period_outliers += 1;
+            if self.period_outliers >= PERIOD_RELOCK {
+                self.sync_period = interval;
+                self.period_outliers = 0;
+            }
+        }
+    }
+
+    /// Puts the SYNC that arrived at `now` on the drive's cycle grid and
+    /// returns its instant there, µs. The producer's SYNCs leave on their
+    /// deadlines or after them, so an arrival up to 0.8 of a period after
+    /// the expected instant is that SYNC, late; one within a quarter period
+    /// of it pulls the grid a sixteenth of the way (the clock follows the
+    /// producer's), one further off leaves it, unless [`PERIOD_RELOCK`] in a
+    /// row say the grid moved.
+    fn lock_grid(&mut self, now: Micros) -> f64 {
+        let t = now as f64;
+        let period = self.sync_period as f64;
+        let Some(last) = self.sync_grid else {
+            self.sync_grid = Some(t);
+            return t;
+        };
+        let periods = ((t - last) / period + 0.2).floor().max(1.0);
+        let expected = last + periods * period;
+        let err = t - expected;
+        let grid = if err.abs() <= 0.25 * period {
+            self.grid_outliers = 0;
+            expected + err / 16.0
+        } else {
+            self.grid_outliers += 1;
+            if self.grid_outliers >= PERIOD_RELOCK {
+                self.grid_outliers = 0;
+                t
+            } else {
+                expected
+            }
+        };
+        self.sync_grid = Some(grid);
+        grid
+    }
+
     /// The mean of the disc's readings over the last SYNC period.
     fn torque_window_mean(&self) -> f64 {
         let steps = (self.sync_period as f64 / self.step_us.max(1.0)).round() as usize;
@@ -661,14 +738,13 @@ impl Drive {
     fn set_target(&mut self, counts: i32) {
         let clamped = counts.clamp(self.limits.0, self.limits.1);
         self.limit_active = clamped != counts;
-        self.previous_target = self.target;
         self.target = clamped;
     }
 
     /// Latches the target and the demand to the actual position, so a stale target can never cause a jump.
     fn latch_target(&mut self) {
         self.target = self.sense.counts;
-        self.previous_target = self.sense.counts;
+        self.segment = Segment::hold(counts_to_rad(self.sense.counts));
         self.servo.demand = counts_to_rad(self.sense.counts);
         self.servo.demand_velocity = 0.0;
         self.servo.integral = 0.0;
@@ -939,17 +1015,11 @@ impl Drive {
             }
             S::OperationEnabled if drivable => {
                 if now.saturating_sub(self.enabled_at) >= BRAKE_DELAY_US {
-                    // CSP: interpolate between the last two targets over the
-                    // SYNC period, limited to the module's speed. While the
-                    // brake is still opening the demand stays where it was.
-                    let since = self
-                        .last_sync
-                        .map_or(0, |t| now.saturating_sub(t))
-                        .min(self.sync_period) as f64;
-                    let frac = since / self.sync_period as f64;
-                    let a = counts_to_rad(self.previous_target);
-                    let b = counts_to_rad(self.target);
-                    let goal = a + (b - a) * frac;
+                    // CSP: interpolate along the segment to the target on
+                    // the drive's cycle grid, limited to the module's speed.
+                    // While the brake is still opening the demand stays
+                    // where it was.
+                    let goal = self.segment.at(now as f64, self.sync_period as f64);
                     let before = self.servo.demand_velocity;
                     self.servo.demand_velocity = limited_velocity(
                         goal - self.servo.demand,
@@ -1044,6 +1114,55 @@ fn limited_velocity(remaining: f64, v: f64, vmax: f64, amax: f64, dt: f64) -> f6
     let limit = vmax.min(stopping);
     let wanted = (remaining / dt).clamp(-limit, limit);
     v + (wanted - v).clamp(-step, step)
+}
+
+/// SYNC intervals in a row off the locked period (or SYNCs off the locked
+/// grid) that re-lock the drive to the new one.
+const PERIOD_RELOCK: u8 = 4;
+
+/// One stretch of CSP interpolation on the drive's cycle grid: from where
+/// the goal stood at a SYNC's instant on the grid to the target that SYNC
+/// brought, one period later. A SYNC that arrives late joins the segment
+/// where the grid says it is, so the goal runs on at the same speed. Past
+/// its end the goal goes on at the segment's speed for at most one SYNC
+/// period more (a SYNC that comes late, or a lost RPDO1), then stands.
+///
+/// Interpolating from the target before over the time since the SYNC
+/// arrived, as the drive did, stood the goal still while a SYNC was late and
+/// then ran the next segment in what was left: a kick of the motor at the
+/// demand's acceleration limit, which the torque disc read (a 60 N·m spike
+/// on joint 2 in a capture of the bus). Starting each segment at the
+/// arrival left a smaller kick for every SYNC the simulator's steps took in
+/// half a millisecond late.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Segment {
+    /// Goal at the start, rad.
+    from: f64,
+    /// Goal at the end: the target, rad.
+    to: f64,
+    /// Start, µs.
+    start: f64,
+    /// End, µs (after the start).
+    end: f64,
+}
+
+impl Segment {
+    /// Standing at `at` rad.
+    fn hold(at: f64) -> Segment {
+        Segment {
+            from: at,
+            to: at,
+            start: 0.0,
+            end: 1.0,
+        }
+    }
+
+    /// The goal at `t` µs, rad, with SYNC period `period` µs.
+    fn at(&self, t: f64, period: f64) -> f64 {
+        let span = (self.end - self.start).max(1.0);
+        let frac = ((t - self.start) / span).clamp(0.0, 1.0 + period / span);
+        self.from + (self.to - self.from) * frac
+    }
 }
 
 /// Bandwidth of the position loop, Hz (a triple pole there).
@@ -1974,6 +2093,78 @@ mod tests {
                 data: 0x282u32.to_le_bytes().to_vec()
             }
         );
+    }
+
+    /// How cycle `k` of [`ramp_under`] goes: µs until its SYNC, whether its
+    /// RPDO1 and its SYNC reach the drive.
+    type CycleFate = fn(u32) -> (Micros, bool, bool);
+
+    /// The largest acceleration of the demand, rad/s², on a steady ramp
+    /// (0.24 rad/s) with the bus's timing disturbed as `fate` says: its share
+    /// of the motor's torque is inertia × acceleration, which the torque disc
+    /// reads.
+    fn ramp_under(fate: CycleFate) -> f64 {
+        let mut b = Bench::new();
+        b.enable();
+        b.advance(super::BRAKE_DELAY_US);
+        let step = 40; // counts per 2 ms cycle
+        let mut target = 1000;
+        let (mut worst, mut before): (f64, f64) = (0.0, 0.0);
+        // 260 ms: within the master heartbeat's timeout, which this bench does not feed.
+        for k in 0..130 {
+            target += step;
+            let (wait, rpdo, sync) = fate(k);
+            if rpdo {
+                let node = b.drive.node();
+                b.frame(
+                    Rpdo1 {
+                        controlword: 0x0F,
+                        target_position: target,
+                    }
+                    .frame(node),
+                );
+            }
+            let end = b.now + wait;
+            while b.now < end {
+                b.now += 500;
+                b.drive.step(b.now, 0.0005, b.sense, &mut Vec::new());
+                // A joint that follows its demand exactly.
+                b.sense.counts = rad_to_counts(b.drive.servo.demand);
+                let v = b.drive.servo.demand_velocity;
+                if k > 50 {
+                    worst = worst.max(((v - before) / 0.0005).abs());
+                }
+                before = v;
+            }
+            if sync {
+                b.frame(proto::canopen::sync_frame());
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn a_late_or_lost_sync_or_rpdo_does_not_kick_the_interpolation() {
+        // The drive interpolates on its own cycle grid, locked to the SYNCs,
+        // and goes on at the segment's speed for a period when a SYNC or an
+        // RPDO1 does not come in time. Interpolating from the SYNC's arrival
+        // over the last interval ran the segment after a late SYNC in the
+        // 0.5 ms left: the demand accelerated at its limit (31.4 rad/s² here),
+        // a kick of the motor the disc read.
+        let fates: [(&str, CycleFate); 4] = [
+            ("steady", |_| (2_000, true, true)),
+            ("SYNC 1.5 ms late", |k| match k {
+                100 => (3_500, true, true),
+                101 => (500, true, true),
+                _ => (2_000, true, true),
+            }),
+            ("SYNC lost", |k| (2_000, true, k != 100)),
+            ("RPDO1 lost", |k| (2_000, k != 100, true)),
+        ];
+        for (name, fate) in fates {
+            let a = ramp_under(fate);
+            assert!(a < 1.0, "{name}: the demand accelerates at {a:.2} rad/s²");
+        }
     }
 
     #[test]

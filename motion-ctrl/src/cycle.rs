@@ -816,11 +816,12 @@ mod tests {
         r.step();
         let want = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.0005);
         assert!((r.out.rpdo[0].target_position - want).abs() <= 1);
-        // A setpoint that stopped coming is extrapolated two master periods at most, then held.
+        // A setpoint that stopped coming is not extrapolated further: the
+        // joint comes to rest where it is.
         r.input.setpoint_age_us = Some(10_000);
         r.step();
         r.step();
-        let held = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.004);
+        let held = rad_to_counts(counts_to_rad(1000) + 0.1 * 0.0005);
         assert!((r.out.rpdo[0].target_position - held).abs() <= 1);
         assert_eq!(r.cycle.limited_events(), 0);
     }

@@ -4,10 +4,11 @@
 //! master cycle, out of phase with the bus. Each bus cycle the target is
 //! extrapolated by the feed-forward over the setpoint's age on the master's
 //! sample clock, back as well as forward (a setpoint that arrived before the
-//! instant the clock puts it at), never by more than two master periods, so
-//! a setpoint one period late is still followed smoothly and a missing one
-//! holds rather than runs away. The result then passes a speed and acceleration limit that
-//! plans its braking, so a jump in the master's target becomes a ramp that
+//! instant the clock puts it at), forward by less than two master periods,
+//! so a setpoint one period late is still followed smoothly; past that the
+//! master fell silent, and the joint comes to rest where it is at the
+//! acceleration limit rather than run away. The result then passes a speed
+//! and acceleration limit that plans its braking, so a jump in the master's target becomes a ramp that
 //! arrives without overshoot; each time the limit starts to act it is counted.
 //! This is safety in depth: the drives limit again.
 //!
@@ -131,6 +132,12 @@ impl Interpolator {
     /// One bus cycle of joint `j`: the master's `target` (rad) and `feed_forward`
     /// (rad/s), written `age_s` seconds ago. Returns the position to command, rad.
     pub fn step(&mut self, j: usize, target: f64, feed_forward: f64, age_s: f64) -> f64 {
+        // Past the horizon the master fell silent: come to rest from the
+        // commanded speed where the joint is, as `hold` does, rather than
+        // brake onto the last extrapolated goal and turn back to it.
+        if age_s >= self.horizon && target.is_finite() && feed_forward.is_finite() {
+            return self.hold(j);
+        }
         let (Some(track), Some(lim)) = (self.tracks.get_mut(j), self.limits.get(j)) else {
             return target;
         };
@@ -140,15 +147,9 @@ impl Interpolator {
             track.velocity = 0.0;
             return track.position;
         }
-        let feed_forward = feed_forward.clamp(-vmax, vmax);
-        let age = age_s.clamp(-self.master_period, self.horizon);
-        let goal = target + feed_forward * age;
-        // Past the horizon the goal stands still.
-        let v_goal = if age_s < self.horizon {
-            feed_forward
-        } else {
-            0.0
-        };
+        let v_goal = feed_forward.clamp(-vmax, vmax);
+        let age = age_s.max(-self.master_period);
+        let goal = target + v_goal * age;
 
         let e = goal - track.position;
         let exact = e / dt;
@@ -188,8 +189,11 @@ impl Interpolator {
 /// the jitter of its timer and of the network; taking the arrival time as the
 /// sample time would turn that jitter into position noise of speed × jitter.
 /// Each sequence step is one master period, so the estimate advances by the
-/// period per step and is pulled a sixteenth of the way towards each arrival;
-/// an arrival over a period off (a restart, a long stall) starts it afresh.
+/// period per step and is pulled a sixty-fourth of the way towards each
+/// arrival (a sixteenth left 5.8 rad/s² of commanded noise at 0.8 rad/s with
+/// ±0.3 ms of jitter, a sixty-fourth 1.45); an arrival over a period late (a
+/// restart, a long stall) or over half a period early (the back-to-back
+/// writes after a stall) starts it afresh.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct SampleClock {
     /// Estimated sample time of the last sequence, ns on the caller's clock, and that sequence.
@@ -206,10 +210,15 @@ impl SampleClock {
                 let steps = u64::from(sequence.wrapping_sub(seq));
                 let predicted = t.saturating_add(steps.saturating_mul(period_ns));
                 let err = arrival_ns as i128 - predicted as i128;
-                if err.unsigned_abs() > u128::from(period_ns) {
+                // Over a period late (a stall), or so early that it cannot
+                // be jitter (the master writing the cycles it owes after a
+                // stall, back to back): the grid is lost, start afresh. A
+                // clock left to run ahead of such a burst would date its
+                // setpoints in the future, and the joint would turn back.
+                if err > i128::from(period_ns) || err < -(i128::from(period_ns) / 2) {
                     arrival_ns
                 } else {
-                    (predicted as i128 + err / 16) as u64
+                    (predicted as i128 + err / 64) as u64
                 }
             }
             None => arrival_ns,
@@ -271,12 +280,15 @@ mod tests {
         assert!((ip.step(0, 1.0, 0.5, 0.001) - 1.0005).abs() < 1e-12);
         // An early arrival: the goal is back along the feed-forward.
         assert!((ip.step(0, 1.0, 0.5, -0.001) - 0.9995).abs() < 1e-12);
-        // The master fell silent: however old its setpoint, it moves at most two periods on.
+        assert!((ip.step(0, 1.0, 0.5, 0.0039) - 1.00195).abs() < 1e-12);
+        // The master fell silent: however old its setpoint, the joint comes
+        // to rest where it is (at this acceleration limit, at once).
         let mut last = 0.0;
-        for age_ms in [2, 4, 6, 50, 1000] {
+        for age_ms in [4, 6, 50, 1000] {
             last = ip.step(0, 1.0, 0.5, age_ms as f64 * 1e-3);
         }
-        assert!((last - 1.002).abs() < 1e-12, "{last}");
+        assert!((last - 1.00195).abs() < 1e-12, "{last}");
+        assert_eq!(ip.velocity(0), 0.0);
         assert_eq!(ip.limited_events(), 0);
     }
 
@@ -372,50 +384,68 @@ mod tests {
         assert_eq!(ip.limited_events(), 1, "holding is no warning");
     }
 
-    /// The master's setpoints of a smooth path, sampled every master period at
-    /// `phase_ns` before the bus cycles' grid and arriving `transit_ns` later
-    /// with the given jitter, stamped by a [`SampleClock`] and aged at each
-    /// bus read as motion-ctrl does. Returns the largest commanded
-    /// acceleration, rad/s², and the largest deviation from the path, rad.
-    fn chain(phase_ns: i64, transit_ns: i64, jitter_ns: &[i64]) -> (f64, f64) {
+    /// What [`chain`] saw after its first 200 cycles.
+    struct ChainRun {
+        /// Largest commanded acceleration, rad/s².
+        accel: f64,
+        /// Largest deviation from the path over the last 1000 cycles, rad.
+        deviation: f64,
+        /// Slowest commanded speed, rad/s (the path never moves back).
+        slowest: f64,
+    }
+
+    /// The master's setpoints of a smooth path that only moves forward,
+    /// sampled every master period on the bus cycles' grid less `phase_ns`,
+    /// arriving when `arrival` says (from the sequence and its sample time,
+    /// ns), stamped by a [`SampleClock`] and aged at each bus read as
+    /// motion-ctrl does.
+    fn chain(phase_ns: i64, arrival: impl Fn(usize, i64) -> i64) -> ChainRun {
         const PERIOD: i64 = 2_000_000;
-        let (amp, w) = (0.5, 1.0);
+        let (amp, w) = (2.0, 0.4);
         let x = |t: f64| amp * (1.0 - (w * t).cos());
         let v = |t: f64| amp * w * (w * t).sin();
         let mut ip = Interpolator::new(DT, DT, limits(2.0, 40.0));
         ip.reset(0, 0.0);
         let mut clock = SampleClock::default();
-        // The newest setpoint that has arrived: (sequence, target, feed-forward, stamp ns).
-        let mut latest: Option<(u16, f64, f64, u64)> = None;
+        // The newest setpoint that has arrived: (target, feed-forward, stamp ns).
+        let mut latest: Option<(f64, f64, u64)> = None;
         let mut next = 0usize;
-        let (mut worst_a, mut worst_dev, mut prev) = (0.0f64, 0.0f64, (0.0, 0.0));
+        let mut run = ChainRun {
+            accel: 0.0,
+            deviation: 0.0,
+            slowest: f64::INFINITY,
+        };
+        let mut prev = (0.0, 0.0);
         for k in 1..3000i64 {
             let read = k * PERIOD;
             // Every setpoint that arrived by this read, in order.
             loop {
                 let sample = next as i64 * PERIOD - phase_ns;
-                let arrival = sample + transit_ns + jitter_ns[next % jitter_ns.len()];
-                if arrival > read {
+                let at = arrival(next, sample);
+                if at > read {
                     break;
                 }
                 let t = sample as f64 * 1e-9;
-                let stamp = clock.observe(next as u16, arrival.max(0) as u64, PERIOD as u64);
-                latest = Some((next as u16, x(t), v(t), stamp));
+                let stamp = clock.observe(next as u16, at.max(0) as u64, PERIOD as u64);
+                latest = Some((x(t), v(t), stamp));
                 next += 1;
             }
-            let Some((_, target, ff, stamp)) = latest else {
+            let Some((target, ff, stamp)) = latest else {
                 continue;
             };
             let age = (read - stamp as i64) as f64 * 1e-9;
             let p = ip.step(0, target, ff, age);
             let vel = (p - prev.0) / DT;
             if k > 200 {
-                worst_a = worst_a.max(((vel - prev.1) / DT).abs());
-                worst_dev = worst_dev.max((p - x(read as f64 * 1e-9)).abs());
+                run.accel = run.accel.max(((vel - prev.1) / DT).abs());
+                run.slowest = run.slowest.min(vel);
+            }
+            if k > 2000 {
+                run.deviation = run.deviation.max((p - x(read as f64 * 1e-9)).abs());
             }
             prev = (p, vel);
         }
-        (worst_a, worst_dev)
+        run
     }
 
     #[test]
@@ -423,18 +453,51 @@ mod tests {
         // The master's and the bus's 2 ms cycles run on one clock at a phase
         // set at start-up. Whatever the phase, and with a setpoint now and then
         // arriving just after the read it was meant for, the commanded motion
-        // follows the path (at most 0.5 rad/s²) with the sample clock's small
-        // noise (about 3.6 rad/s² here), not the stutter at the acceleration
-        // limit (40 rad/s²) that a horizon of one period and ages clamped at
-        // zero gave in three phases of ten: the torque discs read a stutter
-        // as an external force. The lag is the transit, 0.3 ms at 0.5 rad/s.
+        // follows the path (at most 0.32 rad/s²) with the sample clock's small
+        // noise (1.45 rad/s² here; 5.8 with a clock gain of 1/16), not the
+        // stutter at the acceleration limit (40 rad/s²) that a horizon of one
+        // period and ages clamped at zero gave in three phases of ten: the
+        // torque discs read a stutter as an external force. The lag is the
+        // transit, 0.3 ms at up to 0.8 rad/s.
         let jitter = [0, 150_000, -150_000, 300_000, -50_000, 100_000, -300_000];
         for phase_us in (0..2000).step_by(100) {
-            let (a, dev) = chain(phase_us * 1000, 300_000, &jitter);
-            assert!(a < 5.0, "phase {phase_us} µs: commanded {a:.2} rad/s²");
+            let run = chain(phase_us * 1000, |seq, sample| {
+                sample + 300_000 + jitter[seq % jitter.len()]
+            });
             assert!(
-                dev < 2e-4,
-                "phase {phase_us} µs: {dev:.2e} rad off the path"
+                run.accel < 2.0,
+                "phase {phase_us} µs: commanded {:.2} rad/s²",
+                run.accel
+            );
+            assert!(
+                run.deviation < 3e-4,
+                "phase {phase_us} µs: {:.2e} rad off the path",
+                run.deviation
+            );
+        }
+    }
+
+    #[test]
+    fn a_burst_of_setpoints_after_a_stall_of_the_master_never_moves_back() {
+        // The master stalls for 20 ms, then writes the cycles it owes back to
+        // back, 0.2 ms apart. They are all late: the joint catches up, and
+        // never turns back on a sample clock that runs ahead of them.
+        for phase_us in (0..2000).step_by(250) {
+            let run = chain(phase_us * 1000, |seq, sample| match seq {
+                1000..=1010 => {
+                    (1010 * 2_000_000 - phase_us * 1000) + 300_000 + (seq as i64 - 1000) * 200_000
+                }
+                _ => sample + 300_000,
+            });
+            assert!(
+                run.slowest >= 0.0,
+                "phase {phase_us} µs: moved back at {:.3} rad/s",
+                run.slowest
+            );
+            assert!(
+                run.deviation < 3e-4,
+                "phase {phase_us} µs: {:.2e} rad off the path after the stall",
+                run.deviation
             );
         }
     }
