@@ -23,13 +23,19 @@ fn ephemeral_low() -> u16 {
 /// at once do not race for the same one (port 0's pick when none is free
 /// there); each is held until all are chosen.
 pub fn free_ports(host: &str, n: usize) -> std::io::Result<Vec<u16>> {
+    hold_ports(host, n)?
+        .iter()
+        .map(|l| l.local_addr().map(|a| a.port()))
+        .collect()
+}
+
+/// Listeners on `n` distinct free ports of `host` below the ephemeral range.
+fn hold_ports(host: &str, n: usize) -> std::io::Result<Vec<TcpListener>> {
     let mut held = Vec::with_capacity(n);
     for _ in 0..n {
         held.push(hold_free(host)?);
     }
-    held.iter()
-        .map(|l| l.local_addr().map(|a| a.port()))
-        .collect()
+    Ok(held)
 }
 
 /// A listener on a free port of `host` below the ephemeral range.
@@ -57,16 +63,26 @@ mod tests {
     use super::*;
 
     #[test]
-    fn free_ports_are_distinct_below_the_ephemeral_range_and_bind() {
-        let ports = free_ports("127.0.0.1", 6).expect("ports");
+    fn free_ports_are_distinct_below_the_ephemeral_range_and_bound_while_chosen() {
+        // Checked on the listeners that held them: once they are dropped,
+        // another test of this binary may take a port for its own system
+        // (a CI run saw a re-bind here fail so).
+        let held = hold_ports("127.0.0.1", 6).expect("ports");
+        let ports: Vec<u16> = held
+            .iter()
+            .map(|l| l.local_addr().expect("bound").port())
+            .collect();
         for (i, p) in ports.iter().enumerate() {
             assert!(*p < ephemeral_low(), "{p} is in the ephemeral range");
             assert!(!ports[..i].contains(p), "{p} twice in {ports:?}");
         }
-        let held: Vec<_> = ports
-            .iter()
-            .map(|p| TcpListener::bind(("127.0.0.1", *p)).expect("it binds"))
-            .collect();
-        assert_eq!(held.len(), 6);
+        // While held, nobody else gets them.
+        for p in &ports {
+            assert!(
+                TcpListener::bind(("127.0.0.1", *p)).is_err(),
+                "{p} could be bound twice"
+            );
+        }
+        assert_eq!(free_ports("127.0.0.1", 3).expect("ports").len(), 3);
     }
 }
