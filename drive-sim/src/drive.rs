@@ -277,6 +277,9 @@ pub struct Drive {
     sync_period: Micros,
     /// The drive's clock locked to the SYNCs.
     sync_lock: SyncLock,
+    /// RPDO1s received since the last SYNC: the master sends one after each
+    /// SYNC, so one means the SYNC that comes is the next, however late.
+    rpdos_since_sync: u8,
     /// Time of the last RPDO1, for the watchdog.
     last_rpdo: Option<Micros>,
     /// Time of the last master heartbeat, for the consumer.
@@ -362,6 +365,7 @@ impl Drive {
             last_sync: None,
             sync_period: 2_000,
             sync_lock: SyncLock::default(),
+            rpdos_since_sync: 0,
             last_rpdo: None,
             last_master_heartbeat: None,
             enabled_at: 0,
@@ -552,6 +556,7 @@ impl Drive {
                 match Rpdo1::decode(frame) {
                     Ok(r) => {
                         self.pending = Some(r);
+                        self.rpdos_since_sync = self.rpdos_since_sync.saturating_add(1);
                         self.last_rpdo = Some(now);
                     }
                     Err(_) => self.malformed += 1,
@@ -601,7 +606,9 @@ impl Drive {
     fn on_sync(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
         self.torque_mean = self.torque_window_mean();
         self.last_sync = Some(now);
-        let grid = self.sync_lock.on_sync(now as f64);
+        let grid = self
+            .sync_lock
+            .on_sync(now as f64, std::mem::take(&mut self.rpdos_since_sync));
         if self.sync_lock.period > 0.0 {
             self.sync_period = self.sync_lock.period.round() as Micros;
         }
@@ -1052,19 +1059,26 @@ fn limited_velocity(remaining: f64, v: f64, vmax: f64, amax: f64, dt: f64) -> f6
 }
 
 /// A drive's clock locked to the SYNCs, a phase-locked loop: it predicts
-/// each SYNC's instant from the last and the period, and corrects both by a
-/// small share of the arrival's error, which is clamped to a quarter period
-/// so that one SYNC however late moves the clock little. The producer's
+/// each SYNC's instant from the last and the period, and corrects the phase
+/// by a small share of the arrival's error, clamped to a quarter period so
+/// that one SYNC however late moves the clock little, and the period by a
+/// smaller share of the errors within that quarter. The producer's
 /// SYNCs leave on their deadlines or after them, so an arrival up to 0.8 of
 /// a period after the prediction is that SYNC, late.
 #[derive(Debug, Clone, Copy, Default)]
 struct SyncLock {
     /// The instant, µs, the clock put the last SYNC at.
     grid: Option<f64>,
+    /// When the last SYNC arrived, µs.
+    arrived: Option<f64>,
     /// The period, µs; 0 until two SYNCs came.
     period: f64,
     /// SYNCs in a row over a quarter period off the prediction.
     off: u8,
+    /// The last intervals between SYNC arrivals, µs, a ring.
+    intervals: [f64; 8],
+    /// Where the next interval goes in `intervals`.
+    next: usize,
 }
 
 impl SyncLock {
@@ -1077,12 +1091,21 @@ impl SyncLock {
     /// Periods without a SYNC after which the clock restarts.
     const LOST_PERIODS: f64 = 20.0;
 
-    /// The instant, µs, of the SYNC that arrived at `t` µs on the clock.
-    fn on_sync(&mut self, t: f64) -> f64 {
+    /// The instant, µs, of the SYNC that arrived at `t` µs on the clock,
+    /// after `rpdos` RPDO1s since the one before. The master sends one RPDO1
+    /// after each SYNC: with exactly one this SYNC is the next on the grid
+    /// however late; with two or more, or none, the time since the last
+    /// says how many periods passed (a SYNC was lost on the bus).
+    fn on_sync(&mut self, t: f64, rpdos: u8) -> f64 {
         let Some(last) = self.grid else {
             self.grid = Some(t);
+            self.arrived = Some(t);
             return t;
         };
+        if let Some(before) = self.arrived.replace(t) {
+            self.intervals[self.next] = t - before;
+            self.next = (self.next + 1) % self.intervals.len();
+        }
         if !(100.0..=100_000.0).contains(&self.period) {
             // The second SYNC gives the period.
             if (100.0..=100_000.0).contains(&(t - last)) {
@@ -1091,7 +1114,11 @@ impl SyncLock {
             self.grid = Some(t);
             return t;
         }
-        let periods = ((t - last) / self.period + 0.2).floor().max(1.0);
+        let periods = if rpdos == 1 {
+            1.0
+        } else {
+            ((t - last) / self.period + 0.2).floor().max(1.0)
+        };
         if periods > Self::LOST_PERIODS {
             self.grid = Some(t);
             return t;
@@ -1102,17 +1129,25 @@ impl SyncLock {
         if err.abs() > quarter {
             self.off += 1;
             if self.off >= Self::RELOCK {
-                *self = SyncLock {
-                    grid: Some(t),
-                    ..SyncLock::default()
-                };
+                // The median of the last intervals, not the last one: after
+                // a stall several SYNCs come in one plant step, 0 µs apart.
+                let mut v = self.intervals;
+                v.sort_by(f64::total_cmp);
+                let median = v[v.len() / 2];
+                if (100.0..=100_000.0).contains(&median) {
+                    self.period = median;
+                }
+                self.off = 0;
+                self.grid = Some(t);
                 return t;
             }
         } else {
             self.off = 0;
+            // Only SYNCs near the prediction tell the period; a stall's
+            // late and bunched ones would pull it off.
+            self.period += Self::PERIOD_GAIN * err / periods;
         }
         let e = err.clamp(-quarter, quarter);
-        self.period += Self::PERIOD_GAIN * e / periods;
         let grid = expected + Self::PHASE_GAIN * e;
         self.grid = Some(grid);
         grid
@@ -2172,6 +2207,38 @@ mod tests {
             let a = ramp_under(fate);
             assert!(a < 3.0, "{name}: the demand accelerates at {a:.2} rad/s²");
         }
+    }
+
+    #[test]
+    fn the_sync_clock_keeps_its_period_through_a_burst_and_follows_a_new_cycle() {
+        let mut lock = SyncLock::default();
+        for k in 0..100 {
+            lock.on_sync(f64::from(k) * 2_000.0, 1);
+        }
+        assert!((lock.period - 2_000.0).abs() < 1.0, "{}", lock.period);
+        // The plant stalled 30 ms: fifteen SYNCs come in one step, one in the
+        // next, then on time. (Taking the period from the first interval
+        // after a restart took 500 µs here.)
+        for _ in 0..15 {
+            lock.on_sync(230_000.0, 1);
+            assert!((lock.period - 2_000.0).abs() < 20.0, "{}", lock.period);
+        }
+        lock.on_sync(230_500.0, 1);
+        let mut grid = 0.0;
+        for k in 116..200 {
+            grid = lock.on_sync(f64::from(k) * 2_000.0, 1);
+            assert!(
+                (lock.period - 2_000.0).abs() < 20.0,
+                "SYNC {k}: {}",
+                lock.period
+            );
+        }
+        assert!((grid - 398_000.0).abs() < 100.0, "{grid}");
+        // The master starts a 1 ms cycle.
+        for k in 0..40 {
+            lock.on_sync(500_000.0 + f64::from(k) * 1_000.0, 1);
+        }
+        assert!((lock.period - 1_000.0).abs() < 10.0, "{}", lock.period);
     }
 
     #[test]
