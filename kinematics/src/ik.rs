@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::assembly::{Assembly, Cols, MAX_JOINTS};
 use crate::jacobian::StackJacobian;
-use crate::planes::Candidates;
+use crate::planes::{Candidates, Pairs};
 
 /// Which solver produced a result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -373,7 +373,11 @@ fn sort_small<T>(items: &mut [T], key: impl Fn(&T) -> f64) {
 }
 
 /// FK of candidates against one target, sharing the arm joints they have
-/// in common. It is the whole chain of each candidate's own angles; only
+/// in common. It is the whole chain, the same steps as
+/// [`Assembly::fk_parts`], evaluated over each candidate's own sines and
+/// cosines: the pairs its returned angles were taken from (each angle is
+/// `atan2` of its pair, or a sum or flip of such angles, and folding adds
+/// whole turns; debug builds check every angle against its pair). Only
 /// the frame the comparison is made in changes: with `A`, `a` the frame
 /// after the shared joints and `Rw`, `w` the rest of the chain (tool
 /// included), the flange is `R = A·Rw`, `p = a + A·w`, so
@@ -390,8 +394,9 @@ struct FkCheck<'a> {
     trt: Matrix3<f64>,
     /// The target position, world.
     tp: Vector3<f64>,
-    /// The shared joints' values the frames below are for.
-    prev: [f64; MAX_SHARED],
+    /// The shared joints' values and sines and cosines the frames below
+    /// are for.
+    prev: [(f64, (f64, f64)); MAX_SHARED],
     /// The frame after each shared joint for `prev`.
     frames: [(Cols, Vector3<f64>); MAX_SHARED],
     /// How many entries of `prev` and `frames` are valid.
@@ -426,7 +431,7 @@ impl<'a> FkCheck<'a> {
             split: split.min(asm.dof()).min(MAX_SHARED),
             trt,
             tp: *tp,
-            prev: [0.0; MAX_SHARED],
+            prev: [(0.0, (0.0, 1.0)); MAX_SHARED],
             frames: [(IDENTITY, Vector3::zeros()); MAX_SHARED],
             valid: 0,
             // With no shared joints, A is the identity.
@@ -437,14 +442,20 @@ impl<'a> FkCheck<'a> {
 
     /// The target in the frame `A` after `q`'s shared joints (and the
     /// next joint's fixed transform): `Aᵀ·tr·tool_rᵀ` and `Aᵀ·(tp − a)`.
-    /// The frames of the joints `q` shares with the last call's are
-    /// reused.
+    /// `sc` holds the sines and cosines of `q`. The frames of the joints
+    /// `q` shares with the last call's (the same values and pairs, bit
+    /// for bit) are reused.
     #[inline]
-    fn shared(&mut self, q: &[f64]) -> (Cols, Vector3<f64>) {
+    fn shared(&mut self, q: &[f64], sc: &Pairs) -> (Cols, Vector3<f64>) {
         let chain = &self.asm.chain;
         let k = self.split;
+        let same = |a: (f64, (f64, f64)), b: (f64, (f64, f64))| {
+            a.0.to_bits() == b.0.to_bits()
+                && a.1 .0.to_bits() == b.1 .0.to_bits()
+                && a.1 .1.to_bits() == b.1 .1.to_bits()
+        };
         let mut start = 0;
-        while start < self.valid && self.prev[start] == q[start] {
+        while start < self.valid && same(self.prev[start], (q[start], sc[start])) {
             start += 1;
         }
         if start < k || self.valid < k {
@@ -454,10 +465,10 @@ impl<'a> FkCheck<'a> {
                 self.frames[start - 1]
             };
             for i in start..k {
-                let (s, c) = crate::trig::sin_cos(q[i]);
+                let (s, c) = sc[i];
                 chain[i].step_cols(&mut r, &mut p, q[i], s, c);
                 self.frames[i] = (r, p);
-                self.prev[i] = q[i];
+                self.prev[i] = (q[i], sc[i]);
             }
             self.valid = k;
             // A also takes the next joint's fixed transform, so the rest
@@ -474,16 +485,9 @@ impl<'a> FkCheck<'a> {
 
     /// Position and orientation error of the flange at `q` against the
     /// target as [`FkCheck::shared`] gave it for `q`'s shared joints
-    /// (`m`, `tl`). `sc` holds `(sin, cos)` of `q` for the joints from
-    /// `split` on (computed by the caller for every candidate first, see
-    /// [`Assembly::ik_analytic_into`]).
+    /// (`m`, `tl`). `sc` holds `(sin, cos)` of `q`.
     #[inline]
-    fn rest(
-        &self,
-        q: &[f64],
-        sc: &[(f64, f64); MAX_JOINTS],
-        (m, tl): &(Cols, Vector3<f64>),
-    ) -> (f64, f64) {
+    fn rest(&self, q: &[f64], sc: &Pairs, (m, tl): &(Cols, Vector3<f64>)) -> (f64, f64) {
         let chain = &self.asm.chain;
         let k = self.split;
         let (mut r, mut p) = (IDENTITY, Vector3::zeros());
@@ -611,17 +615,36 @@ impl Assembly {
         let Some(planes) = self.planes.as_ref() else {
             return false;
         };
-        let n = self.dof();
         let tr = *target.rotation.to_rotation_matrix().matrix();
         let tp = target.translation.vector;
         let mut candidates = Candidates::new();
         planes.solve(&tr, &tp, seed, &mut candidates);
+        self.check_into(&candidates, planes, &tr, &tp, seed, opts, out);
+        true
+    }
+
+    /// Checks the closed form's `candidates` by FK against the target
+    /// (`tr`, `tp`) and puts those that pass into `out`, folded near the
+    /// seed, nearest first. Each candidate's FK is evaluated over the
+    /// sines and cosines its angles were taken from (see [`FkCheck`]).
+    #[allow(clippy::too_many_arguments)]
+    fn check_into(
+        &self,
+        candidates: &Candidates,
+        planes: &crate::planes::Decomposition,
+        tr: &Matrix3<f64>,
+        tp: &Vector3<f64>,
+        seed: &[f64],
+        opts: &IkOptions,
+        out: &mut AnalyticSolutions,
+    ) {
+        let n = self.dof();
         let task = planes.task();
         out.task = task;
         out.target_distance = tp.norm();
         // Candidates come grouped by arm configuration, so checking them by
         // FK can share the frames of the arm joints.
-        let mut fk = FkCheck::new(self, planes.arm_joints(), &tr, &tp);
+        let mut fk = FkCheck::new(self, planes.arm_joints(), tr, tp);
         // Three passes over the candidates: fold them all, check them all
         // by FK, then decide. One candidate's fold and check are a long
         // chain of dependent steps (about 130 cycles); done one candidate
@@ -662,14 +685,21 @@ impl Assembly {
             inside[k] = bits;
             finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
         }
-        // The sines and cosines the checks need beyond the shared joints.
-        let split = fk.split;
-        // Only the entries from `split` on are read (all zero bits, so
-        // the start is a plain clear).
-        let mut sc = [[(0.0, 0.0); MAX_JOINTS]; 8];
-        for (q, sc) in qs[..cands.len()].iter().zip(&mut sc) {
-            for i in split..n {
-                sc[i] = crate::trig::sin_cos(q[i]);
+        // The sines and cosines the closed form took the angles from.
+        let sc = &candidates.sc;
+        #[cfg(debug_assertions)]
+        for (q, sc) in qs[..cands.len()].iter().zip(sc) {
+            // Folding adds whole turns, so each folded angle still has
+            // its pair's sine and cosine (to the rounding of the turns).
+            for i in 0..n {
+                let (s, c) = crate::trig::sin_cos(q[i]);
+                let tol = 1e-12 * (1.0 + q[i].abs());
+                debug_assert!(
+                    !q[i].is_finite() || ((s - sc[i].0).abs() < tol && (c - sc[i].1).abs() < tol),
+                    "angle {} of joint {i} is not atan2 of its pair {:?}",
+                    q[i],
+                    sc[i]
+                );
             }
         }
         // The target in the frame after each candidate's shared joints,
@@ -679,7 +709,7 @@ impl Assembly {
         let mut shared = [(IDENTITY, Vector3::zeros()); 8];
         for k in 0..cands.len() {
             if finite[k] {
-                shared[k] = fk.shared(&qs[k][..n]);
+                shared[k] = fk.shared(&qs[k][..n], &sc[k]);
             }
         }
         let mut errors = [(f64::INFINITY, f64::INFINITY); 8];
@@ -768,7 +798,6 @@ impl Assembly {
                 sort_small(items, |s| s.orientation_error);
             }
         }
-        true
     }
 
     /// The numerical solver alone: damped least squares (Levenberg–
@@ -919,4 +948,83 @@ fn error_twist(
     let dp = tp - p;
     let w = Rotation3::from_matrix_unchecked(tr * r.transpose()).scaled_axis();
     Vector6::new(dp.x, dp.y, dp.z, w.x, w.y, w.z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The closed form's candidates for the pose of `q` on paper-6dof.
+    fn candidates(arm: &Assembly, q: &[f64]) -> (Matrix3<f64>, Vector3<f64>, Candidates) {
+        let (tr, tp) = arm.fk_parts(q);
+        let mut c = Candidates::new();
+        arm.planes
+            .as_ref()
+            .unwrap()
+            .solve(&tr, &tp, &[0.0; 6], &mut c);
+        (tr, tp, c)
+    }
+
+    /// What the check returns for `c`, as joint vectors.
+    fn checked(
+        arm: &Assembly,
+        tr: &Matrix3<f64>,
+        tp: &Vector3<f64>,
+        c: &Candidates,
+    ) -> Vec<[f64; 6]> {
+        let mut out = AnalyticSolutions::new();
+        let planes = arm.planes.as_ref().unwrap();
+        arm.check_into(
+            c,
+            planes,
+            tr,
+            tp,
+            &[0.0; 6],
+            &IkOptions::default(),
+            &mut out,
+        );
+        out.solutions()
+            .iter()
+            .map(|s| std::array::from_fn(|i| s.q[i]))
+            .collect()
+    }
+
+    /// The check evaluates FK over the candidates' own sines and cosines,
+    /// so a candidate the closed form got wrong (angle and pair alike) in
+    /// any joint is dropped, whether off by 10⁻⁵ rad or by π, whichever
+    /// candidate it is (a flip, the first of an arm configuration, or one
+    /// whose arm frame the others share), and the rest still pass.
+    #[test]
+    fn a_corrupted_candidate_is_rejected_by_the_fk_check() {
+        let arm = Assembly::builtin("paper-6dof").unwrap();
+        let q = [0.4, -0.7, 1.1, 0.5, -0.9, 0.3];
+        let (tr, tp, clean) = candidates(&arm, &q);
+        assert_eq!(clean.len, 8);
+        let all = checked(&arm, &tr, &tp, &clean);
+        assert_eq!(all.len(), 8);
+        for k in 0..8 {
+            for i in 0..6 {
+                for by in [1e-5, -0.3, std::f64::consts::PI] {
+                    let mut bad = Candidates::new();
+                    bad.items = clean.items;
+                    bad.sc = clean.sc;
+                    bad.len = clean.len;
+                    bad.corrupt(k, i, by);
+                    let got = checked(&arm, &tr, &tp, &bad);
+                    let wrong: [f64; 6] = std::array::from_fn(|j| bad.items[k][j]);
+                    let same = |a: &[f64; 6], b: &[f64; 6]| {
+                        a.iter().zip(b).all(|(x, y)| {
+                            let d = (x - y).rem_euclid(TAU);
+                            d.min(TAU - d) < 1e-12
+                        })
+                    };
+                    assert!(
+                        !got.iter().any(|s| same(s, &wrong)),
+                        "candidate {k} with joint {i} off by {by} passed the check"
+                    );
+                    assert_eq!(got.len(), 7, "candidate {k}, joint {i}, {by}");
+                }
+            }
+        }
+    }
 }

@@ -139,9 +139,17 @@ pub(crate) struct Planar {
 /// One candidate from an analytic solver, before verification.
 pub(crate) type Candidate = [f64; 8];
 
+/// A candidate's `(sin θ, cos θ)` per joint: the pair each angle was
+/// taken from (`θ = atan2(s, c)`, or a sum of such angles whose pair
+/// follows by the angle-sum identities, or a flip by π and a sign). The
+/// FK check evaluates the chain over these.
+pub(crate) type Pairs = [(f64, f64); 8];
+
 /// Up to 8 candidates on the stack (the most either shape gives).
 pub(crate) struct Candidates {
     pub(crate) items: [Candidate; 8],
+    /// `sc[k][i]`: the sine and cosine of `items[k][i]`.
+    pub(crate) sc: [Pairs; 8],
     pub(crate) len: usize,
 }
 
@@ -149,19 +157,39 @@ impl Candidates {
     pub(crate) fn new() -> Candidates {
         Candidates {
             items: [[0.0; 8]; 8],
+            sc: [[(0.0, 1.0); 8]; 8],
             len: 0,
         }
     }
 
-    fn push(&mut self, c: Candidate) {
+    fn push(&mut self, c: Candidate, sc: Pairs) {
         if self.len < self.items.len() {
             self.items[self.len] = c;
+            self.sc[self.len] = sc;
             self.len += 1;
         }
     }
 
+    /// A candidate whose pairs the solver did not carry: they are taken
+    /// from the angles.
+    fn push_angles(&mut self, c: Candidate) {
+        let mut sc = [(0.0, 1.0); 8];
+        for (pair, &q) in sc.iter_mut().zip(&c) {
+            *pair = crate::trig::sin_cos(q);
+        }
+        self.push(c, sc);
+    }
+
     pub(crate) fn as_slice(&self) -> &[Candidate] {
         &self.items[..self.len]
+    }
+
+    /// Test hook: corrupts candidate `k`'s joint `i` by `by` rad, angle
+    /// and pair alike (what a wrong closed form would give).
+    #[cfg(test)]
+    pub(crate) fn corrupt(&mut self, k: usize, i: usize, by: f64) {
+        self.items[k][i] += by;
+        self.sc[k][i] = crate::trig::sin_cos(self.items[k][i]);
     }
 }
 
@@ -325,7 +353,7 @@ impl SphericalWrist {
         // Each shoulder: the wrist centre and the two wrist directions
         // after the base turn, and the elbow angles.
         let mut elbows = [(
-            -0.0,
+            (-0.0, 0.0, 1.0),
             Vector3::zeros(),
             Vector3::zeros(),
             Vector3::zeros(),
@@ -341,12 +369,13 @@ impl SphericalWrist {
                 continue;
             };
             for &q2 in &q2s[..k2] {
-                elbows[count] = (t0, v, t1, u1, q2);
+                elbows[count] = ((t0, s0, c0), v, t1, u1, q2);
                 count += 1;
             }
         }
-        let mut arms = [(Vector3::zeros(), Vector3::zeros(), [0.0; 3]); 4];
-        for (&(t0, v, t1, u1, (q2, s2, c2)), arm) in elbows[..count].iter().zip(&mut arms) {
+        let mut arms = [(Vector3::zeros(), Vector3::zeros(), [(0.0, 0.0, 1.0); 3]); 4];
+        for (&((t0, s0, c0), v, t1, u1, (q2, s2, c2)), arm) in elbows[..count].iter().zip(&mut arms)
+        {
             let reach = self.p23 + ax[2].rot(s2, c2, &self.p34);
             let (q1, s1, c1) = ax[1].sp1_sc(&reach, &v).unwrap_or_else(|| {
                 let (s, c) = crate::trig::sin_cos(seed[1]);
@@ -354,11 +383,12 @@ impl SphericalWrist {
             });
             // Joints 2 and 3 are parallel: one turn of their sum, whose
             // sine and cosine follow from theirs.
-            let s2 = self.s12 * s2;
-            let (ss, cs) = (s1 * c2 + c1 * s2, c1 * c2 - s1 * s2);
+            let s2s = self.s12 * s2;
+            let (ss, cs) = (s1 * c2 + c1 * s2s, c1 * c2 - s1 * s2s);
             let target = ax[1].rot(-ss, cs, &t1);
             let w0 = ax[1].rot(-ss, cs, &u1);
-            *arm = (target, w0, [-t0, q1, q2]);
+            // θ1 = −t0: its sine changes sign.
+            *arm = (target, w0, [(-t0, -s0, c0), (q1, s1, c1), (q2, s2, c2)]);
         }
         let mut pairs = [([((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2], 0, false); 4];
         for (arm, pair) in arms[..count].iter().zip(&mut pairs) {
@@ -424,27 +454,58 @@ impl SphericalWrist {
         Some((wr.k1.sp1_sc(target, c)?, wr.k2.sp1_sc(&self.h[5], c)?))
     }
 
-    /// The candidates of one arm configuration `arm` from its wrist pairs:
-    /// the flange roll (subproblem 1) that takes `u` to `w0` after the
-    /// arm and the pair's turns.
+    /// The candidates of one arm configuration `arm` (its angles with
+    /// their sines and cosines) from its wrist pairs: the flange roll
+    /// (subproblem 1) that takes `u` to `w0` after the arm and the pair's
+    /// turns. Each candidate goes out with the sine and cosine of every
+    /// angle; the flip's follow by sign changes (θ + π negates both, −θ
+    /// the sine).
     #[inline]
     fn wrist_roll(
         &self,
         &(pairs, count, flip): &WristPairs,
         w0: &Vector3<f64>,
-        arm: [f64; 3],
+        arm: [Angle; 3],
         seed: &[f64],
         out: &mut Candidates,
     ) {
         let ax = &self.ax;
+        let [(q0, s0, c0), (q1, s1, c1), (q2, s2, c2)] = arm;
         for &((q3, s3, c3), (q4, s4, c4)) in &pairs[..count] {
             let w = ax[4].rot(-s4, c4, &ax[3].rot(-s3, c3, w0));
-            let q5 = ax[5].sp1(&self.u.v, &w).unwrap_or(seed[5]);
-            let [q0, q1, q2] = arm;
-            out.push([q0, q1, q2, q3, q4, q5, 0.0, 0.0]);
+            let (q5, s5, c5) = ax[5].sp1_sc(&self.u.v, &w).unwrap_or_else(|| {
+                let (s, c) = crate::trig::sin_cos(seed[5]);
+                (seed[5], s, c)
+            });
+            let one = (0.0, 1.0);
+            out.push(
+                [q0, q1, q2, q3, q4, q5, 0.0, 0.0],
+                [
+                    (s0, c0),
+                    (s1, c1),
+                    (s2, c2),
+                    (s3, c3),
+                    (s4, c4),
+                    (s5, c5),
+                    one,
+                    one,
+                ],
+            );
             if flip {
                 let pi = std::f64::consts::PI;
-                out.push([q0, q1, q2, q3 + pi, -q4, q5 + pi, 0.0, 0.0]);
+                out.push(
+                    [q0, q1, q2, q3 + pi, -q4, q5 + pi, 0.0, 0.0],
+                    [
+                        (s0, c0),
+                        (s1, c1),
+                        (s2, c2),
+                        (-s3, -c3),
+                        (-s4, c4),
+                        (-s5, -c5),
+                        one,
+                        one,
+                    ],
+                );
             }
         }
     }
@@ -542,7 +603,7 @@ impl Planar {
                     let u = across(&h[4]);
                     c[4] = sp1(&h[4], &u, &(r4 * u)).unwrap_or(seed[4]);
                 }
-                out.push(c);
+                out.push_angles(c);
             }
         }
     }

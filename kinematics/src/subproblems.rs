@@ -122,25 +122,6 @@ impl UnitAxis {
         Some((crate::trig::atan2(y, x), y * inv, x * inv))
     }
 
-    /// Subproblem 1, the angle alone (as [`sp1`]).
-    #[inline(always)]
-    pub(crate) fn sp1(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<f64> {
-        let (a, b) = match self.shape {
-            Shape::X => ((p1.y, p1.z), (p2.y, p2.z)),
-            Shape::Y => ((p1.z, p1.x), (p2.z, p2.x)),
-            Shape::Z => ((p1.x, p1.y), (p2.x, p2.y)),
-            Shape::General => return sp1(&self.v, p1, p2),
-        };
-        let (na, nb) = (a.0 * a.0 + a.1 * a.1, b.0 * b.0 + b.1 * b.1);
-        if na < EPS * EPS || nb < EPS * EPS {
-            return None;
-        }
-        Some(crate::trig::atan2(
-            self.sign * (a.0 * b.1 - a.1 * b.0),
-            a.0 * b.0 + a.1 * b.1,
-        ))
-    }
-
     /// `m·k`: a signed column of `m` for a coordinate axis.
     #[inline(always)]
     pub(crate) fn through(&self, m: &Matrix3<f64>) -> Vector3<f64> {
