@@ -401,10 +401,8 @@ struct FkCheck<'a> {
     frames: [(Cols, Vector3<f64>); MAX_SHARED],
     /// How many entries of `prev` and `frames` are valid.
     valid: usize,
-    /// `Aᵀ·tr·tool_rᵀ` for the shared joints `prev`, as columns.
-    m: Cols,
-    /// `Aᵀ·(tp − a)` for the shared joints `prev`.
-    tl: Vector3<f64>,
+    /// Whether [`FkCheck::shared`] has given a target yet.
+    started: bool,
 }
 
 /// The most leading joints candidates share (a spherical wrist's arm):
@@ -434,9 +432,7 @@ impl<'a> FkCheck<'a> {
             prev: [(0.0, (0.0, 1.0)); MAX_SHARED],
             frames: [(IDENTITY, Vector3::zeros()); MAX_SHARED],
             valid: 0,
-            // With no shared joints, A is the identity.
-            m: columns(&trt),
-            tl: *tp,
+            started: false,
         }
     }
 
@@ -444,9 +440,10 @@ impl<'a> FkCheck<'a> {
     /// next joint's fixed transform): `Aᵀ·tr·tool_rᵀ` and `Aᵀ·(tp − a)`.
     /// `sc` holds the sines and cosines of `q`. The frames of the joints
     /// `q` shares with the last call's (the same values and pairs, bit
-    /// for bit) are reused.
+    /// for bit) are reused, and when it shares all of them the target is
+    /// the last call's: `None`.
     #[inline]
-    fn shared(&mut self, q: &[f64], sc: &Pairs) -> (Cols, Vector3<f64>) {
+    fn shared(&mut self, q: &[f64], sc: &Pairs) -> Option<(Cols, Vector3<f64>)> {
         let chain = &self.asm.chain;
         let k = self.split;
         let same = |a: (f64, (f64, f64)), b: (f64, (f64, f64))| {
@@ -458,7 +455,11 @@ impl<'a> FkCheck<'a> {
         while start < self.valid && same(self.prev[start], (q[start], sc[start])) {
             start += 1;
         }
-        if start < k || self.valid < k {
+        if self.started && start >= k {
+            return None;
+        }
+        self.started = true;
+        {
             let (mut r, mut p) = if start == 0 {
                 (IDENTITY, Vector3::zeros())
             } else {
@@ -477,17 +478,19 @@ impl<'a> FkCheck<'a> {
                 next.fixed_cols(&mut r, &mut p);
             }
             let a = Matrix3::from_columns(&r);
-            self.m = columns(&(a.transpose() * self.trt));
-            self.tl = a.transpose() * (self.tp - p);
+            Some((
+                columns(&(a.transpose() * self.trt)),
+                a.transpose() * (self.tp - p),
+            ))
         }
-        (self.m, self.tl)
     }
 
     /// Position and orientation error of the flange at `q` against the
     /// target as [`FkCheck::shared`] gave it for `q`'s shared joints
-    /// (`m`, `tl`). `sc` holds `(sin, cos)` of `q`.
+    /// (`m`, `tl`), before their square roots ([`Squared::roots`]).
+    /// `sc` holds `(sin, cos)` of `q`.
     #[inline]
-    fn rest(&self, q: &[f64], sc: &Pairs, (m, tl): &(Cols, Vector3<f64>)) -> (f64, f64) {
+    fn rest(&self, q: &[f64], sc: &Pairs, (m, tl): &(Cols, Vector3<f64>)) -> Squared {
         let chain = &self.asm.chain;
         let k = self.split;
         let (mut r, mut p) = (IDENTITY, Vector3::zeros());
@@ -507,17 +510,53 @@ impl<'a> FkCheck<'a> {
         }
         // The tool's offset; its rotation is in `m` already.
         self.asm.tool.offset_cols(&r, &mut p);
+        let (orient, small) = angle_between(&r, m, || {
+            pose_error(
+                &Matrix3::from_columns(&r),
+                &p,
+                &Matrix3::from_columns(m),
+                tl,
+            )
+            .1
+        });
+        Squared {
+            position: (tl - p).norm_squared(),
+            orient,
+            small,
+        }
+    }
+}
+
+/// A candidate's errors before their square roots, which are taken for
+/// all candidates in one pass after the chains (independent of each
+/// other there, and two to an SSE2 instruction where the compiler pairs
+/// them), instead of at the end of each chain, where the next candidate
+/// waited on them.
+#[derive(Debug, Clone, Copy)]
+struct Squared {
+    /// The squared position error, m².
+    position: f64,
+    /// `x² = sin²(θ/2)` of the orientation error θ when `small`, else θ.
+    orient: f64,
+    /// θ is below 2·10⁻⁸ and given as `x²`.
+    small: bool,
+}
+
+impl Squared {
+    /// A candidate that was not checked (not finite).
+    const NONE: Squared = Squared {
+        position: f64::INFINITY,
+        orient: f64::INFINITY,
+        small: false,
+    };
+
+    /// Position error, m, and orientation error, rad.
+    #[inline(always)]
+    fn roots(&self) -> (f64, f64) {
+        let root = (if self.small { self.orient } else { 0.0 }).sqrt();
         (
-            (tl - p).norm(),
-            angle_between(&r, m, || {
-                pose_error(
-                    &Matrix3::from_columns(&r),
-                    &p,
-                    &Matrix3::from_columns(m),
-                    tl,
-                )
-                .1
-            }),
+            self.position.sqrt(),
+            if self.small { 2.0 * root } else { self.orient },
         )
     }
 }
@@ -530,17 +569,19 @@ impl<'a> FkCheck<'a> {
 /// solution; 9 multiplies and one square root instead of a 3 × 3 product,
 /// two square roots and a division. Larger angles (rejected or reduced-task
 /// candidates) take `exact`, the atan2 form, which keeps its digits near π.
+/// Returns `(x², true)` for a small angle (θ = 2·√(x²), taken later by
+/// [`Squared::roots`]), else `(θ, false)`.
 #[inline(always)]
-fn angle_between(a: &Cols, b: &Cols, exact: impl FnOnce() -> f64) -> f64 {
+fn angle_between(a: &Cols, b: &Cols, exact: impl FnOnce() -> f64) -> (f64, bool) {
     let d2 =
         (a[0] - b[0]).norm_squared() + (a[1] - b[1]).norm_squared() + (a[2] - b[2]).norm_squared();
     // The test on x² = d2/8 < 10⁻¹⁶ (x < 10⁻⁸), so that the branch
     // does not wait on the square root.
     let x2 = d2 * 0.125;
     if x2 < 1e-16 {
-        2.0 * x2.sqrt()
+        (x2, true)
     } else {
-        exact()
+        (exact(), false)
     }
 }
 
@@ -706,17 +747,29 @@ impl Assembly {
         // once per arm configuration, then every candidate's own joints:
         // two passes, so that the arm configurations' chains overlap, and
         // then the candidates'.
-        let mut shared = [(IDENTITY, Vector3::zeros()); 8];
+        // Each distinct arm configuration's target is computed and
+        // stored once; a candidate keeps the index of its own.
+        let mut targets = [([Vector3::zeros(); 3], Vector3::zeros()); 8];
+        let mut arm_of = [0usize; 8];
+        let mut arms = 0;
         for k in 0..cands.len() {
             if finite[k] {
-                shared[k] = fk.shared(&qs[k][..n], &sc[k]);
+                if let Some(t) = fk.shared(&qs[k][..n], &sc[k]) {
+                    targets[arms] = t;
+                    arms += 1;
+                }
+                arm_of[k] = arms - 1;
             }
         }
-        let mut errors = [(f64::INFINITY, f64::INFINITY); 8];
+        let mut squared = [Squared::NONE; 8];
         for k in 0..cands.len() {
             if finite[k] {
-                errors[k] = fk.rest(&qs[k][..n], &sc[k], &shared[k]);
+                squared[k] = fk.rest(&qs[k][..n], &sc[k], &targets[arm_of[k]]);
             }
+        }
+        let mut errors = [(0.0, 0.0); 8];
+        for (e, s) in errors.iter_mut().zip(&squared) {
+            *e = s.roots();
         }
         let mut count = 0;
         // The accepted candidates in the order found, and their squared
