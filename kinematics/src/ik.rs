@@ -493,17 +493,23 @@ impl<'a> FkCheck<'a> {
     fn rest(&self, q: &[f64], sc: &Pairs, (m, tl): &(Cols, Vector3<f64>)) -> Squared {
         let chain = &self.asm.chain;
         let k = self.split;
-        let (mut r, mut p) = (IDENTITY, Vector3::zeros());
-        if let Some(next) = chain.get(k) {
-            // The next joint's motion from the identity.
-            if next.prismatic {
-                p.z = q[k];
-            } else {
+        // The next joint's motion from the identity, built as whole
+        // values (set entry by entry, the frame went through memory).
+        let (mut r, mut p) = match chain.get(k) {
+            Some(next) if next.prismatic => (IDENTITY, Vector3::new(0.0, 0.0, q[k])),
+            Some(_) => {
                 let (s, c) = sc[k];
-                r[0] = Vector3::new(c, s, 0.0);
-                r[1] = Vector3::new(-s, c, 0.0);
+                (
+                    [
+                        Vector3::new(c, s, 0.0),
+                        Vector3::new(-s, c, 0.0),
+                        Vector3::z(),
+                    ],
+                    Vector3::zeros(),
+                )
             }
-        }
+            None => (IDENTITY, Vector3::zeros()),
+        };
         for i in k + 1..q.len() {
             let (s, c) = sc[i];
             chain[i].step_cols(&mut r, &mut p, q[i], s, c);
@@ -703,26 +709,27 @@ impl Assembly {
             *l = (j.lower, j.upper);
         }
         for (k, c) in cands.iter().enumerate() {
-            // The limit bits and the folded angles are gathered in locals
-            // and stored once: a read-modify-write of `inside[k]` per
-            // joint would chain every joint's fold through memory.
+            // The limit bits are gathered in a local and stored once: a
+            // read-modify-write of `inside[k]` per joint would chain every
+            // joint's fold through memory. The folded angles go straight
+            // into `qs[k]`: gathered in a local array too, the copy read
+            // them back 16 bytes at a time over 8-byte stores, which the
+            // processor cannot forward (a stall per pair).
             let mut bits = 0u32;
-            let mut q = [0.0; MAX_JOINTS];
             for i in 0..n {
                 // Candidates share their arm angles: an angle equal to the
                 // last candidate's folds the same.
                 if k > 0 && c[i].to_bits() == cands[k - 1][i].to_bits() {
-                    q[i] = qs[k - 1][i];
+                    qs[k][i] = qs[k - 1][i];
                     bits |= inside[k - 1] & (1 << i);
                 } else {
                     let (lo, hi) = limits[i];
                     let (v, ins) = fold(c[i], seed[i], lo, hi);
                     // `+ 0.0` turns −0 into 0 for the printed tables.
-                    q[i] = v + 0.0;
+                    qs[k][i] = v + 0.0;
                     bits |= u32::from(ins) << i;
                 }
             }
-            qs[k] = q;
             inside[k] = bits;
             finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
         }
@@ -775,7 +782,9 @@ impl Assembly {
         // The accepted candidates in the order found, and their squared
         // distances from the seed; placed into `out` below.
         let mut accepted = [0usize; 8];
-        let mut dists = [0.0; 8];
+        // Unused entries stay infinite, so the placing below can count
+        // over all 8 without a bound that depends on `count`.
+        let mut dists = [f64::INFINITY; 8];
         let all_inside = (1u32 << n) - 1;
         for k in 0..cands.len() {
             if !finite[k] {
@@ -816,9 +825,10 @@ impl Assembly {
         // of random distances are jumps the processor mispredicts), and
         // each solution is written once, in its place.
         for i in 0..count {
+            let d = dists[i];
             let mut place = 0;
-            for j in 0..count {
-                place += usize::from(dists[j] < dists[i] || (dists[j] == dists[i] && j < i));
+            for (j, &e) in dists.iter().enumerate() {
+                place += usize::from(e < d) + usize::from(e == d && j < i);
             }
             let k = accepted[i];
             let (pe, re) = errors[k];

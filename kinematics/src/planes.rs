@@ -136,14 +136,17 @@ pub(crate) struct Planar {
     d: f64,
 }
 
+/// The most joints an analytic decomposition has (a spherical wrist's 6).
+pub(crate) const MAX_ANALYTIC: usize = 6;
+
 /// One candidate from an analytic solver, before verification.
-pub(crate) type Candidate = [f64; 8];
+pub(crate) type Candidate = [f64; MAX_ANALYTIC];
 
 /// A candidate's `(sin θ, cos θ)` per joint: the pair each angle was
 /// taken from (`θ = atan2(s, c)`, or a sum of such angles whose pair
 /// follows by the angle-sum identities, or a flip by π and a sign). The
 /// FK check evaluates the chain over these.
-pub(crate) type Pairs = [(f64, f64); 8];
+pub(crate) type Pairs = [(f64, f64); MAX_ANALYTIC];
 
 /// Up to 8 candidates on the stack (the most either shape gives).
 pub(crate) struct Candidates {
@@ -156,8 +159,9 @@ pub(crate) struct Candidates {
 impl Candidates {
     pub(crate) fn new() -> Candidates {
         Candidates {
-            items: [[0.0; 8]; 8],
-            sc: [[(0.0, 1.0); 8]; 8],
+            // Zeros, a plain clear (only pushed entries are read).
+            items: [[0.0; MAX_ANALYTIC]; 8],
+            sc: [[(0.0, 0.0); MAX_ANALYTIC]; 8],
             len: 0,
         }
     }
@@ -173,7 +177,7 @@ impl Candidates {
     /// A candidate whose pairs the solver did not carry: they are taken
     /// from the angles.
     fn push_angles(&mut self, c: Candidate) {
-        let mut sc = [(0.0, 1.0); 8];
+        let mut sc = [(0.0, 1.0); MAX_ANALYTIC];
         for (pair, &q) in sc.iter_mut().zip(&c) {
             *pair = crate::trig::sin_cos(q);
         }
@@ -477,24 +481,14 @@ impl SphericalWrist {
                 let (s, c) = crate::trig::sin_cos(seed[5]);
                 (seed[5], s, c)
             });
-            let one = (0.0, 1.0);
             out.push(
-                [q0, q1, q2, q3, q4, q5, 0.0, 0.0],
-                [
-                    (s0, c0),
-                    (s1, c1),
-                    (s2, c2),
-                    (s3, c3),
-                    (s4, c4),
-                    (s5, c5),
-                    one,
-                    one,
-                ],
+                [q0, q1, q2, q3, q4, q5],
+                [(s0, c0), (s1, c1), (s2, c2), (s3, c3), (s4, c4), (s5, c5)],
             );
             if flip {
                 let pi = std::f64::consts::PI;
                 out.push(
-                    [q0, q1, q2, q3 + pi, -q4, q5 + pi, 0.0, 0.0],
+                    [q0, q1, q2, q3 + pi, -q4, q5 + pi],
                     [
                         (s0, c0),
                         (s1, c1),
@@ -502,8 +496,6 @@ impl SphericalWrist {
                         (-s3, -c3),
                         (-s4, c4),
                         (-s5, -c5),
-                        one,
-                        one,
                     ],
                 );
             }
@@ -595,7 +587,7 @@ impl Planar {
                 let reach = self.p23 + rot(&h[2], q2, &self.p34);
                 let q1 = sp1(&h[1], &reach, &v).unwrap_or(seed[1]);
                 let q3 = self.s4 * (phi - q1 - self.s3 * q2);
-                let mut c = [q0, q1, q2, q3, 0.0, 0.0, 0.0, 0.0];
+                let mut c = [q0, q1, q2, q3, 0.0, 0.0];
                 if self.roll {
                     let r4 = (rotation(&h[0], q0) * rotation(&h[1], phi)).transpose()
                         * r
