@@ -459,30 +459,28 @@ impl<'a> FkCheck<'a> {
             return None;
         }
         self.started = true;
-        {
-            let (mut r, mut p) = if start == 0 {
-                (IDENTITY, Vector3::zeros())
-            } else {
-                self.frames[start - 1]
-            };
-            for i in start..k {
-                let (s, c) = sc[i];
-                chain[i].step_cols(&mut r, &mut p, q[i], s, c);
-                self.frames[i] = (r, p);
-                self.prev[i] = (q[i], sc[i]);
-            }
-            self.valid = k;
-            // A also takes the next joint's fixed transform, so the rest
-            // of the chain starts with a bare turn.
-            if let Some(next) = chain.get(k) {
-                next.fixed_cols(&mut r, &mut p);
-            }
-            let a = Matrix3::from_columns(&r);
-            Some((
-                columns(&(a.transpose() * self.trt)),
-                a.transpose() * (self.tp - p),
-            ))
+        let (mut r, mut p) = if start == 0 {
+            (IDENTITY, Vector3::zeros())
+        } else {
+            self.frames[start - 1]
+        };
+        for i in start..k {
+            let (s, c) = sc[i];
+            chain[i].step_cols(&mut r, &mut p, q[i], s, c);
+            self.frames[i] = (r, p);
+            self.prev[i] = (q[i], sc[i]);
         }
+        self.valid = k;
+        // A also takes the next joint's fixed transform, so the rest
+        // of the chain starts with a bare turn.
+        if let Some(next) = chain.get(k) {
+            next.fixed_cols(&mut r, &mut p);
+        }
+        let a = Matrix3::from_columns(&r);
+        Some((
+            columns(&(a.transpose() * self.trt)),
+            a.transpose() * (self.tp - p),
+        ))
     }
 
     /// Position and orientation error of the flange at `q` against the
@@ -535,9 +533,8 @@ impl<'a> FkCheck<'a> {
 
 /// A candidate's errors before their square roots, which are taken for
 /// all candidates in one pass after the chains (independent of each
-/// other there, and two to an SSE2 instruction where the compiler pairs
-/// them), instead of at the end of each chain, where the next candidate
-/// waited on them.
+/// other there) instead of at the end of each chain, where the next
+/// candidate's work waited on them.
 #[derive(Debug, Clone, Copy)]
 struct Squared {
     /// The squared position error, m².
