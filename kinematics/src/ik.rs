@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::assembly::{Assembly, Cols, MAX_JOINTS};
 use crate::jacobian::StackJacobian;
-use crate::planes::Candidates;
+use crate::planes::{Candidates, Pairs};
 
 /// Which solver produced a result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -373,7 +373,11 @@ fn sort_small<T>(items: &mut [T], key: impl Fn(&T) -> f64) {
 }
 
 /// FK of candidates against one target, sharing the arm joints they have
-/// in common. It is the whole chain of each candidate's own angles; only
+/// in common. It is the whole chain, the same steps as
+/// [`Assembly::fk_parts`], evaluated over each candidate's own sines and
+/// cosines: the pairs its returned angles were taken from (each angle is
+/// `atan2` of its pair, or a sum or flip of such angles, and folding adds
+/// whole turns; debug builds check every angle against its pair). Only
 /// the frame the comparison is made in changes: with `A`, `a` the frame
 /// after the shared joints and `Rw`, `w` the rest of the chain (tool
 /// included), the flange is `R = A·Rw`, `p = a + A·w`, so
@@ -390,16 +394,15 @@ struct FkCheck<'a> {
     trt: Matrix3<f64>,
     /// The target position, world.
     tp: Vector3<f64>,
-    /// The shared joints' values the frames below are for.
-    prev: [f64; MAX_SHARED],
+    /// The shared joints' values and sines and cosines the frames below
+    /// are for.
+    prev: [(f64, (f64, f64)); MAX_SHARED],
     /// The frame after each shared joint for `prev`.
     frames: [(Cols, Vector3<f64>); MAX_SHARED],
     /// How many entries of `prev` and `frames` are valid.
     valid: usize,
-    /// `Aᵀ·tr·tool_rᵀ` for the shared joints `prev`, as columns.
-    m: Cols,
-    /// `Aᵀ·(tp − a)` for the shared joints `prev`.
-    tl: Vector3<f64>,
+    /// Whether [`FkCheck::shared`] has given a target yet.
+    started: bool,
 }
 
 /// The most leading joints candidates share (a spherical wrist's arm):
@@ -426,94 +429,137 @@ impl<'a> FkCheck<'a> {
             split: split.min(asm.dof()).min(MAX_SHARED),
             trt,
             tp: *tp,
-            prev: [0.0; MAX_SHARED],
+            prev: [(0.0, (0.0, 1.0)); MAX_SHARED],
             frames: [(IDENTITY, Vector3::zeros()); MAX_SHARED],
             valid: 0,
-            // With no shared joints, A is the identity.
-            m: columns(&trt),
-            tl: *tp,
+            started: false,
         }
     }
 
     /// The target in the frame `A` after `q`'s shared joints (and the
     /// next joint's fixed transform): `Aᵀ·tr·tool_rᵀ` and `Aᵀ·(tp − a)`.
-    /// The frames of the joints `q` shares with the last call's are
-    /// reused.
+    /// `sc` holds the sines and cosines of `q`. The frames of the joints
+    /// `q` shares with the last call's (the same values and pairs, bit
+    /// for bit) are reused, and when it shares all of them the target is
+    /// the last call's: `None`.
     #[inline]
-    fn shared(&mut self, q: &[f64]) -> (Cols, Vector3<f64>) {
+    fn shared(&mut self, q: &[f64], sc: &Pairs) -> Option<(Cols, Vector3<f64>)> {
         let chain = &self.asm.chain;
         let k = self.split;
+        let same = |a: (f64, (f64, f64)), b: (f64, (f64, f64))| {
+            a.0.to_bits() == b.0.to_bits()
+                && a.1 .0.to_bits() == b.1 .0.to_bits()
+                && a.1 .1.to_bits() == b.1 .1.to_bits()
+        };
         let mut start = 0;
-        while start < self.valid && self.prev[start] == q[start] {
+        while start < self.valid && same(self.prev[start], (q[start], sc[start])) {
             start += 1;
         }
-        if start < k || self.valid < k {
-            let (mut r, mut p) = if start == 0 {
-                (IDENTITY, Vector3::zeros())
-            } else {
-                self.frames[start - 1]
-            };
-            for i in start..k {
-                let (s, c) = crate::trig::sin_cos(q[i]);
-                chain[i].step_cols(&mut r, &mut p, q[i], s, c);
-                self.frames[i] = (r, p);
-                self.prev[i] = q[i];
-            }
-            self.valid = k;
-            // A also takes the next joint's fixed transform, so the rest
-            // of the chain starts with a bare turn.
-            if let Some(next) = chain.get(k) {
-                next.fixed_cols(&mut r, &mut p);
-            }
-            let a = Matrix3::from_columns(&r);
-            self.m = columns(&(a.transpose() * self.trt));
-            self.tl = a.transpose() * (self.tp - p);
+        if self.started && start >= k {
+            return None;
         }
-        (self.m, self.tl)
+        self.started = true;
+        let (mut r, mut p) = if start == 0 {
+            (IDENTITY, Vector3::zeros())
+        } else {
+            self.frames[start - 1]
+        };
+        for i in start..k {
+            let (s, c) = sc[i];
+            chain[i].step_cols(&mut r, &mut p, q[i], s, c);
+            self.frames[i] = (r, p);
+            self.prev[i] = (q[i], sc[i]);
+        }
+        self.valid = k;
+        // A also takes the next joint's fixed transform, so the rest
+        // of the chain starts with a bare turn.
+        if let Some(next) = chain.get(k) {
+            next.fixed_cols(&mut r, &mut p);
+        }
+        let a = Matrix3::from_columns(&r);
+        Some((
+            columns(&(a.transpose() * self.trt)),
+            a.transpose() * (self.tp - p),
+        ))
     }
 
     /// Position and orientation error of the flange at `q` against the
     /// target as [`FkCheck::shared`] gave it for `q`'s shared joints
-    /// (`m`, `tl`). `sc` holds `(sin, cos)` of `q` for the joints from
-    /// `split` on (computed by the caller for every candidate first, see
-    /// [`Assembly::ik_analytic_into`]).
+    /// (`m`, `tl`), before their square roots ([`Squared::roots`]).
+    /// `sc` holds `(sin, cos)` of `q`.
     #[inline]
-    fn rest(
-        &self,
-        q: &[f64],
-        sc: &[(f64, f64); MAX_JOINTS],
-        (m, tl): &(Cols, Vector3<f64>),
-    ) -> (f64, f64) {
+    fn rest(&self, q: &[f64], sc: &Pairs, (m, tl): &(Cols, Vector3<f64>)) -> Squared {
         let chain = &self.asm.chain;
         let k = self.split;
-        let (mut r, mut p) = (IDENTITY, Vector3::zeros());
-        if let Some(next) = chain.get(k) {
-            // The next joint's motion from the identity.
-            if next.prismatic {
-                p.z = q[k];
-            } else {
+        // The next joint's motion from the identity, built as whole
+        // values (set entry by entry, the frame went through memory).
+        let (mut r, mut p) = match chain.get(k) {
+            Some(next) if next.prismatic => (IDENTITY, Vector3::new(0.0, 0.0, q[k])),
+            Some(_) => {
                 let (s, c) = sc[k];
-                r[0] = Vector3::new(c, s, 0.0);
-                r[1] = Vector3::new(-s, c, 0.0);
+                (
+                    [
+                        Vector3::new(c, s, 0.0),
+                        Vector3::new(-s, c, 0.0),
+                        Vector3::z(),
+                    ],
+                    Vector3::zeros(),
+                )
             }
-        }
+            None => (IDENTITY, Vector3::zeros()),
+        };
         for i in k + 1..q.len() {
             let (s, c) = sc[i];
             chain[i].step_cols(&mut r, &mut p, q[i], s, c);
         }
         // The tool's offset; its rotation is in `m` already.
         self.asm.tool.offset_cols(&r, &mut p);
+        let (orient, small) = angle_between(&r, m, || {
+            pose_error(
+                &Matrix3::from_columns(&r),
+                &p,
+                &Matrix3::from_columns(m),
+                tl,
+            )
+            .1
+        });
+        Squared {
+            position: (tl - p).norm_squared(),
+            orient,
+            small,
+        }
+    }
+}
+
+/// A candidate's errors before their square roots, which are taken for
+/// all candidates in one pass after the chains (independent of each
+/// other there) instead of at the end of each chain, where the next
+/// candidate's work waited on them.
+#[derive(Debug, Clone, Copy)]
+struct Squared {
+    /// The squared position error, m².
+    position: f64,
+    /// `x² = sin²(θ/2)` of the orientation error θ when `small`, else θ.
+    orient: f64,
+    /// θ is below 2·10⁻⁸ and given as `x²`.
+    small: bool,
+}
+
+impl Squared {
+    /// A candidate that was not checked (not finite).
+    const NONE: Squared = Squared {
+        position: f64::INFINITY,
+        orient: f64::INFINITY,
+        small: false,
+    };
+
+    /// Position error, m, and orientation error, rad.
+    #[inline(always)]
+    fn roots(&self) -> (f64, f64) {
+        let root = (if self.small { self.orient } else { 0.0 }).sqrt();
         (
-            (tl - p).norm(),
-            angle_between(&r, m, || {
-                pose_error(
-                    &Matrix3::from_columns(&r),
-                    &p,
-                    &Matrix3::from_columns(m),
-                    tl,
-                )
-                .1
-            }),
+            self.position.sqrt(),
+            if self.small { 2.0 * root } else { self.orient },
         )
     }
 }
@@ -526,17 +572,19 @@ impl<'a> FkCheck<'a> {
 /// solution; 9 multiplies and one square root instead of a 3 × 3 product,
 /// two square roots and a division. Larger angles (rejected or reduced-task
 /// candidates) take `exact`, the atan2 form, which keeps its digits near π.
+/// Returns `(x², true)` for a small angle (θ = 2·√(x²), taken later by
+/// [`Squared::roots`]), else `(θ, false)`.
 #[inline(always)]
-fn angle_between(a: &Cols, b: &Cols, exact: impl FnOnce() -> f64) -> f64 {
+fn angle_between(a: &Cols, b: &Cols, exact: impl FnOnce() -> f64) -> (f64, bool) {
     let d2 =
         (a[0] - b[0]).norm_squared() + (a[1] - b[1]).norm_squared() + (a[2] - b[2]).norm_squared();
     // The test on x² = d2/8 < 10⁻¹⁶ (x < 10⁻⁸), so that the branch
     // does not wait on the square root.
     let x2 = d2 * 0.125;
     if x2 < 1e-16 {
-        2.0 * x2.sqrt()
+        (x2, true)
     } else {
-        exact()
+        (exact(), false)
     }
 }
 
@@ -611,17 +659,36 @@ impl Assembly {
         let Some(planes) = self.planes.as_ref() else {
             return false;
         };
-        let n = self.dof();
         let tr = *target.rotation.to_rotation_matrix().matrix();
         let tp = target.translation.vector;
         let mut candidates = Candidates::new();
         planes.solve(&tr, &tp, seed, &mut candidates);
+        self.check_into(&candidates, planes, &tr, &tp, seed, opts, out);
+        true
+    }
+
+    /// Checks the closed form's `candidates` by FK against the target
+    /// (`tr`, `tp`) and puts those that pass into `out`, folded near the
+    /// seed, nearest first. Each candidate's FK is evaluated over the
+    /// sines and cosines its angles were taken from (see [`FkCheck`]).
+    #[allow(clippy::too_many_arguments)]
+    fn check_into(
+        &self,
+        candidates: &Candidates,
+        planes: &crate::planes::Decomposition,
+        tr: &Matrix3<f64>,
+        tp: &Vector3<f64>,
+        seed: &[f64],
+        opts: &IkOptions,
+        out: &mut AnalyticSolutions,
+    ) {
+        let n = self.dof();
         let task = planes.task();
         out.task = task;
         out.target_distance = tp.norm();
         // Candidates come grouped by arm configuration, so checking them by
         // FK can share the frames of the arm joints.
-        let mut fk = FkCheck::new(self, planes.arm_joints(), &tr, &tp);
+        let mut fk = FkCheck::new(self, planes.arm_joints(), tr, tp);
         // Three passes over the candidates: fold them all, check them all
         // by FK, then decide. One candidate's fold and check are a long
         // chain of dependent steps (about 130 cycles); done one candidate
@@ -639,60 +706,82 @@ impl Assembly {
             *l = (j.lower, j.upper);
         }
         for (k, c) in cands.iter().enumerate() {
-            // The limit bits and the folded angles are gathered in locals
-            // and stored once: a read-modify-write of `inside[k]` per
-            // joint would chain every joint's fold through memory.
+            // The limit bits are gathered in a local and stored once: a
+            // read-modify-write of `inside[k]` per joint would chain every
+            // joint's fold through memory. The folded angles go straight
+            // into `qs[k]`: gathered in a local array too, the copy read
+            // them back 16 bytes at a time over 8-byte stores, which the
+            // processor cannot forward (a stall per pair).
             let mut bits = 0u32;
-            let mut q = [0.0; MAX_JOINTS];
             for i in 0..n {
                 // Candidates share their arm angles: an angle equal to the
                 // last candidate's folds the same.
                 if k > 0 && c[i].to_bits() == cands[k - 1][i].to_bits() {
-                    q[i] = qs[k - 1][i];
+                    qs[k][i] = qs[k - 1][i];
                     bits |= inside[k - 1] & (1 << i);
                 } else {
                     let (lo, hi) = limits[i];
                     let (v, ins) = fold(c[i], seed[i], lo, hi);
                     // `+ 0.0` turns −0 into 0 for the printed tables.
-                    q[i] = v + 0.0;
+                    qs[k][i] = v + 0.0;
                     bits |= u32::from(ins) << i;
                 }
             }
-            qs[k] = q;
             inside[k] = bits;
             finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
         }
-        // The sines and cosines the checks need beyond the shared joints.
-        let split = fk.split;
-        // Only the entries from `split` on are read (all zero bits, so
-        // the start is a plain clear).
-        let mut sc = [[(0.0, 0.0); MAX_JOINTS]; 8];
-        for (q, sc) in qs[..cands.len()].iter().zip(&mut sc) {
-            for i in split..n {
-                sc[i] = crate::trig::sin_cos(q[i]);
+        // The sines and cosines the closed form took the angles from.
+        let sc = &candidates.sc;
+        #[cfg(debug_assertions)]
+        for (q, sc) in qs[..cands.len()].iter().zip(sc) {
+            // Folding adds whole turns, so each folded angle still has
+            // its pair's sine and cosine (to the rounding of the turns).
+            for i in 0..n {
+                let (s, c) = crate::trig::sin_cos(q[i]);
+                let tol = 1e-12 * (1.0 + q[i].abs());
+                debug_assert!(
+                    !q[i].is_finite() || ((s - sc[i].0).abs() < tol && (c - sc[i].1).abs() < tol),
+                    "angle {} of joint {i} is not atan2 of its pair {:?}",
+                    q[i],
+                    sc[i]
+                );
             }
         }
         // The target in the frame after each candidate's shared joints,
         // once per arm configuration, then every candidate's own joints:
         // two passes, so that the arm configurations' chains overlap, and
         // then the candidates'.
-        let mut shared = [(IDENTITY, Vector3::zeros()); 8];
+        // Each distinct arm configuration's target is computed and
+        // stored once; a candidate keeps the index of its own.
+        let mut targets = [([Vector3::zeros(); 3], Vector3::zeros()); 8];
+        let mut arm_of = [0usize; 8];
+        let mut arms = 0;
         for k in 0..cands.len() {
             if finite[k] {
-                shared[k] = fk.shared(&qs[k][..n]);
+                if let Some(t) = fk.shared(&qs[k][..n], &sc[k]) {
+                    targets[arms] = t;
+                    arms += 1;
+                }
+                arm_of[k] = arms - 1;
             }
         }
-        let mut errors = [(f64::INFINITY, f64::INFINITY); 8];
+        let mut squared = [Squared::NONE; 8];
         for k in 0..cands.len() {
             if finite[k] {
-                errors[k] = fk.rest(&qs[k][..n], &sc[k], &shared[k]);
+                squared[k] = fk.rest(&qs[k][..n], &sc[k], &targets[arm_of[k]]);
             }
+        }
+        let mut errors = [(0.0, 0.0); 8];
+        for (e, s) in errors.iter_mut().zip(&squared) {
+            *e = s.roots();
         }
         let mut count = 0;
         // The accepted candidates in the order found, and their squared
         // distances from the seed; placed into `out` below.
         let mut accepted = [0usize; 8];
-        let mut dists = [0.0; 8];
+        // Unused entries stay infinite, so the placing below can count
+        // over all 8 without a bound that depends on `count`.
+        let mut dists = [f64::INFINITY; 8];
         let all_inside = (1u32 << n) - 1;
         for k in 0..cands.len() {
             if !finite[k] {
@@ -733,9 +822,10 @@ impl Assembly {
         // of random distances are jumps the processor mispredicts), and
         // each solution is written once, in its place.
         for i in 0..count {
+            let d = dists[i];
             let mut place = 0;
-            for j in 0..count {
-                place += usize::from(dists[j] < dists[i] || (dists[j] == dists[i] && j < i));
+            for (j, &e) in dists.iter().enumerate() {
+                place += usize::from(e < d) + usize::from(e == d && j < i);
             }
             let k = accepted[i];
             let (pe, re) = errors[k];
@@ -768,7 +858,6 @@ impl Assembly {
                 sort_small(items, |s| s.orientation_error);
             }
         }
-        true
     }
 
     /// The numerical solver alone: damped least squares (Levenberg–
@@ -919,4 +1008,83 @@ fn error_twist(
     let dp = tp - p;
     let w = Rotation3::from_matrix_unchecked(tr * r.transpose()).scaled_axis();
     Vector6::new(dp.x, dp.y, dp.z, w.x, w.y, w.z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The closed form's candidates for the pose of `q` on paper-6dof.
+    fn candidates(arm: &Assembly, q: &[f64]) -> (Matrix3<f64>, Vector3<f64>, Candidates) {
+        let (tr, tp) = arm.fk_parts(q);
+        let mut c = Candidates::new();
+        arm.planes
+            .as_ref()
+            .unwrap()
+            .solve(&tr, &tp, &[0.0; 6], &mut c);
+        (tr, tp, c)
+    }
+
+    /// What the check returns for `c`, as joint vectors.
+    fn checked(
+        arm: &Assembly,
+        tr: &Matrix3<f64>,
+        tp: &Vector3<f64>,
+        c: &Candidates,
+    ) -> Vec<[f64; 6]> {
+        let mut out = AnalyticSolutions::new();
+        let planes = arm.planes.as_ref().unwrap();
+        arm.check_into(
+            c,
+            planes,
+            tr,
+            tp,
+            &[0.0; 6],
+            &IkOptions::default(),
+            &mut out,
+        );
+        out.solutions()
+            .iter()
+            .map(|s| std::array::from_fn(|i| s.q[i]))
+            .collect()
+    }
+
+    /// The check evaluates FK over the candidates' own sines and cosines,
+    /// so a candidate the closed form got wrong (angle and pair alike) in
+    /// any joint is dropped, whether off by 10⁻⁵ rad or by π, whichever
+    /// candidate it is (a flip, the first of an arm configuration, or one
+    /// whose arm frame the others share), and the rest still pass.
+    #[test]
+    fn a_corrupted_candidate_is_rejected_by_the_fk_check() {
+        let arm = Assembly::builtin("paper-6dof").unwrap();
+        let q = [0.4, -0.7, 1.1, 0.5, -0.9, 0.3];
+        let (tr, tp, clean) = candidates(&arm, &q);
+        assert_eq!(clean.len, 8);
+        let all = checked(&arm, &tr, &tp, &clean);
+        assert_eq!(all.len(), 8);
+        for k in 0..8 {
+            for i in 0..6 {
+                for by in [1e-5, -0.3, std::f64::consts::PI] {
+                    let mut bad = Candidates::new();
+                    bad.items = clean.items;
+                    bad.sc = clean.sc;
+                    bad.len = clean.len;
+                    bad.corrupt(k, i, by);
+                    let got = checked(&arm, &tr, &tp, &bad);
+                    let wrong: [f64; 6] = std::array::from_fn(|j| bad.items[k][j]);
+                    let same = |a: &[f64; 6], b: &[f64; 6]| {
+                        a.iter().zip(b).all(|(x, y)| {
+                            let d = (x - y).rem_euclid(TAU);
+                            d.min(TAU - d) < 1e-12
+                        })
+                    };
+                    assert!(
+                        !got.iter().any(|s| same(s, &wrong)),
+                        "candidate {k} with joint {i} off by {by} passed the check"
+                    );
+                    assert_eq!(got.len(), 7, "candidate {k}, joint {i}, {by}");
+                }
+            }
+        }
+    }
 }
