@@ -156,6 +156,10 @@ pub struct Cycle {
     watchdog_tripped: bool,
     /// The master enabled after the last trip or restart: drives may be walked to Operation enabled.
     enable_latch: bool,
+    /// The master's enable edge came while the bus was not up (a drive not
+    /// yet started, or silent): it is granted once the bus is up, as long as
+    /// the master holds enable and nothing trips meanwhile.
+    enable_pending: bool,
     /// Cycles run (wraps), shown in feedback register 3.
     counter: u16,
     /// Per node.
@@ -185,6 +189,7 @@ impl Cycle {
             quick_stop_sent: false,
             watchdog_tripped: false,
             enable_latch: false,
+            enable_pending: false,
             counter: 0,
             nodes: [NodeState::default(); MAX_JOINTS],
             load: BusLoad::new(period_us),
@@ -257,6 +262,7 @@ impl Cycle {
         }
         self.tripped = true;
         self.enable_latch = false;
+        self.enable_pending = false;
         if code == FaultCode::MasterWatchdog {
             self.watchdog_tripped = true;
         }
@@ -303,6 +309,7 @@ impl Cycle {
 
         if !cmd.has(CommandWord::ENABLE) {
             self.enable_latch = false;
+            self.enable_pending = false;
         }
 
         let bus_ok = self.bus_ok(input);
@@ -310,9 +317,17 @@ impl Cycle {
         if enable_rise && !cmd.has(CommandWord::QUICK_STOP) {
             if !count_matches {
                 self.trip(FaultCode::JointCountMismatch, None);
-            } else if self.fault == FaultCode::None && bus_ok {
-                self.enable_latch = true;
+            } else if self.fault == FaultCode::None {
+                // Granted now if the bus is up, else once it is: an edge
+                // that came while a drive was silent for a moment was lost
+                // before, and the drives stayed in Ready to switch on while
+                // the master waited for them with enable held.
+                self.enable_pending = true;
             }
+        }
+        if self.enable_pending && self.fault == FaultCode::None && bus_ok {
+            self.enable_latch = true;
+            self.enable_pending = false;
         }
         if self.enable_latch && !count_matches {
             self.trip(FaultCode::JointCountMismatch, None);
@@ -351,6 +366,7 @@ impl Cycle {
                     ..NodeState::default()
                 };
                 self.enable_latch = false;
+                self.enable_pending = false;
                 if was_moving {
                     self.trip(FaultCode::DriveLost, Some(j));
                 }
@@ -864,6 +880,59 @@ mod tests {
         // A fresh enable edge moves again.
         r.enable();
         assert!(r.status().has(StatusWord::ALL_ENABLED));
+    }
+
+    #[test]
+    fn an_enable_edge_while_a_drive_is_silent_is_granted_once_the_bus_is_up() {
+        let mut r = Rig::new(2);
+        r.silent[1] = true;
+        r.step();
+        // The master enables while drive 2 has not answered yet.
+        r.command(CommandWord::ENABLE);
+        for _ in 0..5 {
+            r.step();
+        }
+        assert!(!r.cycle.enabled(), "granted with the bus down");
+        assert_eq!(r.drives[0].state, Cia402State::ReadyToSwitchOn);
+        // It answers; the master still holds enable: the drives are walked up.
+        r.silent[1] = false;
+        for _ in 0..6 {
+            r.step();
+        }
+        assert!(r.cycle.enabled());
+        assert!(r
+            .drives
+            .iter()
+            .all(|d| d.state == Cia402State::OperationEnabled));
+    }
+
+    #[test]
+    fn a_pending_enable_is_void_after_a_drive_restarts() {
+        let mut r = Rig::new(2);
+        r.silent[1] = true;
+        r.step();
+        r.command(CommandWord::ENABLE);
+        r.step();
+        // Drive 1 boots again meanwhile: only a new edge enables.
+        r.input.nodes[0].boot_count += 1;
+        r.step();
+        r.silent[1] = false;
+        for _ in 0..6 {
+            r.step();
+        }
+        assert!(!r.cycle.enabled(), "enabled without a new edge");
+        assert!(r
+            .drives
+            .iter()
+            .all(|d| d.state != Cia402State::OperationEnabled));
+        // The master's next edge does.
+        r.command(0);
+        r.step();
+        r.command(CommandWord::ENABLE);
+        for _ in 0..6 {
+            r.step();
+        }
+        assert!(r.cycle.enabled());
     }
 
     #[test]

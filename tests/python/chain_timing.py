@@ -17,14 +17,12 @@ while a listener on the bus records every SYNC, RPDO1 and TPDO1, and prints:
 """
 
 import argparse
-import json
 import os
 import statistics
 import struct
-import subprocess
 import time
 
-from measure_stops import Bus, Master, Plant, enable, TOKEN
+from measure_stops import Bus, Master, Plant, TOKEN, enable, start_up
 
 COUNT_RAD = 2 * 3.141592653589793 / 524288
 POSES = ([0.0, -0.3, 0.8, 0.0, 0.6, 0.0], [0.5, 0.5, 0.3, 0.3, 0.2, 0.3])
@@ -50,23 +48,10 @@ def relaxed_env():
 
 def one_run(modarm):
     can = f"udp://239.255.74.{100 + os.getpid() % 100}:{46000 + os.getpid() % 1000}"
-    up = subprocess.Popen(
-        [modarm, "up", "--free-ports", "--json", "--can", can],
-        env=relaxed_env(),
-        stdout=subprocess.PIPE,
-        stderr=open("/tmp/chain_timing-up.log", "w"),
-        text=True,
-    )
+    up, ready = start_up(modarm, relaxed_env(), can, "/tmp/chain_timing-up.log")
     try:
-        ready = None
-        for line in up.stdout:
-            try:
-                m = json.loads(line)
-            except ValueError:
-                continue
-            if m.get("ready"):
-                ready = m
-                break
+        if ready is None:
+            raise RuntimeError("modarm up exited before it was ready; see /tmp/chain_timing-up.log")
         bus = Bus(can)
         bus.start()
         master = Master(ready["master"])

@@ -176,6 +176,26 @@ def is_qsa(sw):
     return sw & 0x6F == 0x07
 
 
+def start_up(modarm, env, can, log):
+    """Starts `modarm up` on free ports and the bus `can`, its log in `log`;
+    returns the process and its ready line (None if it exited before)."""
+    up = subprocess.Popen(
+        [modarm, "up", "--free-ports", "--json", "--can", can],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=open(log, "w"),
+        text=True,
+    )
+    for line in up.stdout:
+        try:
+            m = json.loads(line)
+        except ValueError:
+            continue
+        if m.get("ready"):
+            return up, m
+    return up, None
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--modarm", required=True)
@@ -186,23 +206,8 @@ def main():
     env.pop("MODARM_WATCHDOG_CYCLES", None)
     env.pop("MODARM_SIM_RPDO_TIMEOUT_MS", None)
     env["MODARM_COLLISION_THRESHOLD_NM"] = "off"
-    up = subprocess.Popen(
-        [a.modarm, "up", "--free-ports", "--json", "--can", can],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=open("/tmp/measure_stops-up.log", "w"),
-        text=True,
-    )
+    up, ready = start_up(a.modarm, env, can, "/tmp/measure_stops-up.log")
     try:
-        ready = None
-        for line in up.stdout:
-            try:
-                m = json.loads(line)
-            except ValueError:
-                continue
-            if m.get("ready"):
-                ready = m
-                break
         pids = {p["service"]: p["pid"] for p in ready["processes"]}
         bus = Bus(can)
         bus.start()
