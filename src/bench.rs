@@ -339,7 +339,8 @@ async fn wait_state(c: &Client, state: &str, within: Duration) -> anyhow::Result
 
 /// Waits for `enabled`; after a stop (the design's watchdogs on a shared
 /// machine) recovers as an operator would, so one stop does not end the
-/// bench: up to three tries, as a stop can come again during the enable.
+/// bench: up to `RECOVERY_TRIES` tries half a second apart, as a stop can
+/// come again during the enable.
 async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
     if wait_state(c, "enabled", Duration::from_secs(10))
         .await
@@ -348,7 +349,13 @@ async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
         return Ok(());
     }
     let mut last = None;
-    for _ in 0..3 {
+    for attempt in 0..RECOVERY_TRIES {
+        if attempt > 0 {
+            // Let the telemetry catch up with the refusal: the tries came
+            // 1 ms apart on a stale "disabled" before, all three refused
+            // for the same fault.
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
         let state = c.with(|s| s.telemetry.as_ref().map(|t| t["state"].clone()));
         eprintln!("bench: recovering from {state:?} to go on");
         let _ = request(c, "estop_release", json!({})).await;
@@ -363,10 +370,13 @@ async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
             Err(e) => last = Some(e),
         }
     }
-    Err(last
-        .expect("three tries")
-        .context("the arm could not be enabled again in three tries"))
+    Err(last.expect("at least one try").context(format!(
+        "the arm could not be enabled again in {RECOVERY_TRIES} tries"
+    )))
 }
+
+/// Tries of reset and enable after a stop before the bench gives up.
+const RECOVERY_TRIES: usize = 5;
 
 /// Moves the arm back and forth between two poses for `secs`; the stops seen
 /// on the way (each recovered from as an operator would).
