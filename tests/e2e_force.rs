@@ -223,11 +223,11 @@ fn hand_guiding_follows_a_20_n_push_and_stops_when_it_ends() {
         "still moving {:.2} mm/0.5 s after the push",
         after * 1e3
     );
-    // The estimate sees the push, the right way round. It reads 20.1 N in
-    // most runs on this VM, but 11.3 N in one CI run in which the arm also
-    // moved less (54 mm): in some runs the chain's timing disturbs the torque
-    // readings (open in the master issue). The motion asserted above is what
-    // the issue asks for.
+    // The estimate sees the push, the right way round. It reads 17–20 N on
+    // this VM (it leaves out the arm's own acceleration), but read 11.3 N in
+    // one CI run in which the arm also moved less (54 mm), before the
+    // chain-timing fix (docs/performance.md, "Chain timing as joint 2 sees
+    // it"). The motion asserted above is what the issue asks for.
     assert!(
         (5.0..35.0).contains(&mean_wy),
         "the estimated push is {mean_wy:.1} N, not a push of 20 N along +y"
