@@ -272,10 +272,8 @@ pub struct Drive {
     segment: Segment,
     /// Time of the last SYNC, for the watchdog.
     last_sync: Option<Micros>,
-    /// The SYNC period the drive is locked to, µs (`sync_lock`'s, rounded):
-    /// the interpolation time and the torque filter's window.
-    sync_period: Micros,
-    /// The drive's clock locked to the SYNCs.
+    /// The drive's clock locked to the SYNCs; its period is the
+    /// interpolation time and the torque filter's window ([`Drive::sync_period`]).
     sync_lock: SyncLock,
     /// RPDO1s received since the last SYNC: the master sends one after each
     /// SYNC, so one means the SYNC that comes is the next, however late.
@@ -363,7 +361,6 @@ impl Drive {
             target: 0,
             segment: Segment::hold(0.0),
             last_sync: None,
-            sync_period: 2_000,
             sync_lock: SyncLock::default(),
             rpdos_since_sync: 0,
             last_rpdo: None,
@@ -609,9 +606,6 @@ impl Drive {
         let grid = self
             .sync_lock
             .on_sync(now as f64, std::mem::take(&mut self.rpdos_since_sync));
-        if self.sync_lock.period > 0.0 {
-            self.sync_period = self.sync_lock.period.round() as Micros;
-        }
         // CST: a target torque takes effect at the SYNC, as an RPDO's would.
         self.target_torque = self.torque_written;
         if let Some(r) = self.pending.take() {
@@ -621,7 +615,7 @@ impl Drive {
                 // On the drive's grid: from where the goal stood at this
                 // SYNC's instant there to the new target one period on,
                 // whenever the SYNC itself arrived.
-                let period = self.sync_period as f64;
+                let period = self.sync_period();
                 self.segment = Segment {
                     from: self.segment.at(grid, period),
                     to: counts_to_rad(self.target),
@@ -655,9 +649,18 @@ impl Drive {
         }
     }
 
+    /// The SYNC period the drive is locked to, µs; 2 ms until it has one.
+    fn sync_period(&self) -> f64 {
+        if self.sync_lock.period > 0.0 {
+            self.sync_lock.period
+        } else {
+            2_000.0
+        }
+    }
+
     /// The mean of the disc's readings over the last SYNC period.
     fn torque_window_mean(&self) -> f64 {
-        let steps = (self.sync_period as f64 / self.step_us.max(1.0)).round() as usize;
+        let steps = (self.sync_period() / self.step_us.max(1.0)).round() as usize;
         let n = steps.clamp(1, TORQUE_RING).min(self.torque_filled);
         if n == 0 {
             return self.sense.torque;
@@ -961,7 +964,7 @@ impl Drive {
                     // the drive's cycle grid, limited to the module's speed.
                     // While the brake is still opening the demand stays
                     // where it was.
-                    let goal = self.segment.at(now as f64, self.sync_period as f64);
+                    let goal = self.segment.at(now as f64, self.sync_period());
                     let before = self.servo.demand_velocity;
                     self.servo.demand_velocity = limited_velocity(
                         goal - self.servo.demand,
@@ -1090,6 +1093,8 @@ impl SyncLock {
     const RELOCK: u8 = 4;
     /// Periods without a SYNC after which the clock restarts.
     const LOST_PERIODS: f64 = 20.0;
+    /// Periods a drive takes for one, µs.
+    const PLAUSIBLE_US: std::ops::RangeInclusive<f64> = 100.0..=100_000.0;
 
     /// The instant, µs, of the SYNC that arrived at `t` µs on the clock,
     /// after `rpdos` RPDO1s since the one before. The master sends one RPDO1
@@ -1106,9 +1111,9 @@ impl SyncLock {
             self.intervals[self.next] = t - before;
             self.next = (self.next + 1) % self.intervals.len();
         }
-        if !(100.0..=100_000.0).contains(&self.period) {
+        if !Self::PLAUSIBLE_US.contains(&self.period) {
             // The second SYNC gives the period.
-            if (100.0..=100_000.0).contains(&(t - last)) {
+            if Self::PLAUSIBLE_US.contains(&(t - last)) {
                 self.period = t - last;
             }
             self.grid = Some(t);
@@ -1134,7 +1139,7 @@ impl SyncLock {
                 let mut v = self.intervals;
                 v.sort_by(f64::total_cmp);
                 let median = v[v.len() / 2];
-                if (100.0..=100_000.0).contains(&median) {
+                if Self::PLAUSIBLE_US.contains(&median) {
                     self.period = median;
                 }
                 self.off = 0;

@@ -49,19 +49,21 @@ struct Track {
     limiting: bool,
 }
 
+/// Longest extrapolation, in master periods. With one, the phase of the
+/// master's cycle to the bus's could put its setpoints' arrivals around the
+/// bus read, and every one that arrived just after it left the read with a
+/// setpoint over the horizon: a standing goal for a cycle, a stutter of the
+/// drives at their acceleration limit.
+const HORIZON_PERIODS: f64 = 2.0;
+
 /// The interpolator of every joint of the bus.
 #[derive(Debug, Clone)]
 pub struct Interpolator {
     /// Bus cycle, s.
     dt: f64,
-    /// The master's period, s: an age down to minus this is an early arrival.
+    /// The master's period, s: an age down to minus this is an early
+    /// arrival, and [`HORIZON_PERIODS`] of it the longest extrapolation.
     master_period: f64,
-    /// Longest extrapolation, s: two master periods. With one, the phase of
-    /// the master's cycle to the bus's could put its setpoints' arrivals
-    /// around the bus read, and every one that arrived just after it left
-    /// the read with a setpoint over the horizon: a standing goal for a
-    /// cycle, a stutter of the drives at their acceleration limit.
-    horizon: f64,
     /// Per joint limits.
     limits: [JointLimits; MAX_JOINTS],
     /// Per joint commanded motion.
@@ -76,7 +78,6 @@ impl Interpolator {
         Self {
             dt: bus_period_s.max(1e-6),
             master_period: master_period_s.max(0.0),
-            horizon: 2.0 * master_period_s.max(0.0),
             limits,
             tracks: [Track::default(); MAX_JOINTS],
             limited_events: 0,
@@ -132,21 +133,24 @@ impl Interpolator {
     /// One bus cycle of joint `j`: the master's `target` (rad) and `feed_forward`
     /// (rad/s), written `age_s` seconds ago. Returns the position to command, rad.
     pub fn step(&mut self, j: usize, target: f64, feed_forward: f64, age_s: f64) -> f64 {
+        let Some(track) = self.tracks.get_mut(j) else {
+            return target;
+        };
+        // A non-finite setpoint holds where the joint is.
+        if !target.is_finite() || !feed_forward.is_finite() {
+            track.velocity = 0.0;
+            return track.position;
+        }
         // Past the horizon the master fell silent: come to rest from the
         // commanded speed where the joint is, as `hold` does, rather than
         // brake onto the last extrapolated goal and turn back to it.
-        if age_s >= self.horizon && target.is_finite() && feed_forward.is_finite() {
+        if age_s >= HORIZON_PERIODS * self.master_period {
             return self.hold(j);
         }
         let (Some(track), Some(lim)) = (self.tracks.get_mut(j), self.limits.get(j)) else {
             return target;
         };
         let (dt, vmax, amax) = (self.dt, lim.max_speed.max(0.0), lim.max_accel.max(1e-9));
-        // A non-finite setpoint holds where the joint is.
-        if !target.is_finite() || !feed_forward.is_finite() {
-            track.velocity = 0.0;
-            return track.position;
-        }
         let v_goal = feed_forward.clamp(-vmax, vmax);
         let age = age_s.max(-self.master_period);
         let goal = target + v_goal * age;
@@ -169,7 +173,7 @@ impl Interpolator {
         };
         // Lagging by less than one master period at full speed is smoothing of
         // the master's timing noise; beyond it the setpoint jumped.
-        let limiting = !reached && (goal - next).abs() > vmax * self.horizon.max(dt);
+        let limiting = !reached && (goal - next).abs() > vmax * self.master_period.max(dt);
         if limiting && !track.limiting {
             self.limited_events += 1;
         }

@@ -222,11 +222,9 @@ impl ProcessImage {
                 let at = self.setpoints_at_ns.load(Ordering::Relaxed);
                 input.setpoint_age_us = (at != 0).then(|| {
                     let at = self.origin + Duration::from_nanos(at - 1);
-                    let us = if now >= at {
-                        i128::try_from((now - at).as_micros()).unwrap_or(i128::MAX)
-                    } else {
-                        -i128::try_from((at - now).as_micros()).unwrap_or(i128::MAX)
-                    };
+                    // Signed: the sample clock may put an early arrival after `now`.
+                    let us = now.saturating_duration_since(at).as_micros() as i128
+                        - at.saturating_duration_since(now).as_micros() as i128;
                     us.clamp(i128::from(i32::MIN), i128::from(i32::MAX)) as i32
                 });
             }
