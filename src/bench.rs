@@ -375,6 +375,13 @@ async fn ensure_enabled(c: &Client) -> anyhow::Result<()> {
     )))
 }
 
+/// Enables the arm; a stop during the enable (see the safety row) is
+/// recovered from.
+async fn enable(c: &Client) -> anyhow::Result<()> {
+    let _ = request(c, "enable", json!({})).await;
+    ensure_enabled(c).await
+}
+
 /// Tries of reset and enable after a stop before the bench gives up.
 const RECOVERY_TRIES: usize = 5;
 
@@ -493,9 +500,7 @@ async fn system_rows(
     );
 
     // Enabled and moving back and forth for the run.
-    // A stop during the enable (see the safety row) is recovered from.
-    let _ = request(&c, "enable", json!({})).await;
-    ensure_enabled(&c).await?;
+    enable(&c).await?;
     let m0 = get_text(&format!("{}/metrics", a.motion_http))?;
     let p0 = get_text(&format!("{}/metrics", a.master_http))?;
     let usage0: Vec<_> = stack
@@ -737,9 +742,7 @@ async fn system_rows(
         request(&c, "estop_release", json!({})).await?;
         request(&c, "reset", json!({})).await?;
         wait_state(&c, "disabled", Duration::from_secs(10)).await?;
-        // A stop during the enable (see the safety row) is recovered from.
-        let _ = request(&c, "enable", json!({})).await;
-        ensure_enabled(&c).await?;
+        enable(&c).await?;
     }
     latency_row(
         rows,
@@ -1001,9 +1004,7 @@ async fn one_ms_rows(
         Hello::Refused(e) => bail!("master-pc refused the bench: {e}"),
     };
     wait_state(&c, "disabled", Duration::from_secs(20)).await?;
-    // A stop during the enable (see the safety row) is recovered from.
-    let _ = request(&c, "enable", json!({})).await;
-    ensure_enabled(&c).await?;
+    enable(&c).await?;
     let m0 = get_text(&format!("{}/metrics", a.motion_http))?;
     let p0 = get_text(&format!("{}/metrics", a.master_http))?;
     let t0 = Instant::now();
