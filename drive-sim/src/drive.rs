@@ -536,6 +536,23 @@ impl Drive {
 
     /// Handles one frame seen on the bus, its own included; answers go to `out`.
     pub fn on_frame(&mut self, frame: &CanFrame, now: Micros, out: &mut Vec<CanFrame>) {
+        self.on_frame_at(frame, now, now as f64, None, out);
+    }
+
+    /// Handles one frame like [`Drive::on_frame`] that arrived at
+    /// `arrival_us` µs, after the step that ended at `now`. At a SYNC the
+    /// drive latches its sensors at the instant its clock puts that SYNC at
+    /// (real drives latch their encoders at the SYNC), read through
+    /// `sense_at`, which gives the readings that many seconds from `now`;
+    /// without it the readings stay those of the last step.
+    pub fn on_frame_at(
+        &mut self,
+        frame: &CanFrame,
+        now: Micros,
+        arrival_us: f64,
+        sense_at: Option<&dyn Fn(f64) -> Sense>,
+        out: &mut Vec<CanFrame>,
+    ) {
         if !self.booted {
             return;
         }
@@ -548,7 +565,9 @@ impl Drive {
                     }
                 }
             }
-            Cob::Sync if self.nmt == NmtState::Operational => self.on_sync(now, out),
+            Cob::Sync if self.nmt == NmtState::Operational => {
+                self.on_sync(now, arrival_us, sense_at, out)
+            }
             Cob::Rpdo1(n) if n == node && self.nmt == NmtState::Operational => {
                 match Rpdo1::decode(frame) {
                     Ok(r) => {
@@ -600,12 +619,25 @@ impl Drive {
         }
     }
 
-    fn on_sync(&mut self, now: Micros, out: &mut Vec<CanFrame>) {
+    fn on_sync(
+        &mut self,
+        now: Micros,
+        arrival_us: f64,
+        sense_at: Option<&dyn Fn(f64) -> Sense>,
+        out: &mut Vec<CanFrame>,
+    ) {
         self.torque_mean = self.torque_window_mean();
         self.last_sync = Some(now);
+        // One clock for both: the instant the positions of this SYNC's TPDO1
+        // are sampled at is the one its interpolation segment starts at.
         let grid = self
             .sync_lock
-            .on_sync(now as f64, std::mem::take(&mut self.rpdos_since_sync));
+            .on_sync(arrival_us, std::mem::take(&mut self.rpdos_since_sync));
+        if let Some(sense_at) = sense_at {
+            let offset =
+                ((grid - now as f64) * 1e-6).clamp(-MAX_SENSE_OFFSET_S, MAX_SENSE_OFFSET_S);
+            self.sense = sense_at(offset);
+        }
         // CST: a target torque takes effect at the SYNC, as an RPDO's would.
         self.target_torque = self.torque_written;
         if let Some(r) = self.pending.take() {
@@ -820,12 +852,6 @@ impl Drive {
         self.set_error(trip, out);
         self.forget_torque();
         self.state = Cia402State::QuickStopActive;
-    }
-
-    /// Replaces what the sensors read until the next step: the readings
-    /// latched at a SYNC that fell between two plant steps.
-    pub fn latch_sense(&mut self, sense: Sense) {
-        self.sense = sense;
     }
 
     /// Advances the drive by one plant step of `dt` seconds ending at `now`.
@@ -1060,6 +1086,10 @@ fn limited_velocity(remaining: f64, v: f64, vmax: f64, amax: f64, dt: f64) -> f6
     let wanted = (remaining / dt).clamp(-limit, limit);
     v + (wanted - v).clamp(-step, step)
 }
+
+/// How far from the last plant step a SYNC's sensors are read at most, s:
+/// the plant's state is carried that far along its velocity, no further.
+const MAX_SENSE_OFFSET_S: f64 = 0.01;
 
 /// A drive's clock locked to the SYNCs, a phase-locked loop: it predicts
 /// each SYNC's instant from the last and the period, and corrects the phase
@@ -2212,6 +2242,77 @@ mod tests {
             let a = ramp_under(fate);
             assert!(a < 3.0, "{name}: the demand accelerates at {a:.2} rad/s²");
         }
+    }
+
+    #[test]
+    fn a_sync_is_sampled_at_its_instant_on_the_drive_clock_however_late_it_comes() {
+        // The joint turns at a steady 0.5 rad/s; each TPDO1 must read where
+        // it was at its SYNC's instant on the grid, 2 ms apart. drive-sim's
+        // service once kept a second clock for the sampling that rounded the
+        // time since the last SYNC to whole periods: a SYNC over half a
+        // period late was taken for the next and sampled a period on, 83
+        // counts here, which master-pc's observer read as a torque spike.
+        let mut b = Bench::new();
+        b.enable();
+        let node = b.drive.node();
+        let start = b.now as f64;
+        let speed = 0.5;
+        let at = move |t: f64| rad_to_counts(speed * (t - start) * 1e-6) + 1000;
+        let base = b.sense;
+        let mut worst = 0;
+        // 240 ms: within the master heartbeat's timeout, which this bench does not feed.
+        for k in 1..=120u32 {
+            let grid = start + f64::from(k) * 2_000.0;
+            let late = match k {
+                90 => 1_300.0,
+                100 => 1_900.0,
+                110 => 700.0,
+                _ => 0.0,
+            };
+            b.frame(
+                Rpdo1 {
+                    controlword: 0x0F,
+                    target_position: at(grid + 2_000.0),
+                }
+                .frame(node),
+            );
+            let arrival = grid + late;
+            while (b.now as f64) + 500.0 <= arrival {
+                b.now += 500;
+                b.sense.counts = at(b.now as f64);
+                b.drive.step(b.now, 0.0005, b.sense, &mut Vec::new());
+            }
+            let now = b.now;
+            let sense_at = |offset: f64| Sense {
+                counts: at(now as f64 + offset * 1e6),
+                ..base
+            };
+            let mut out = Vec::new();
+            b.drive.on_frame_at(
+                &proto::canopen::sync_frame(),
+                now,
+                arrival,
+                Some(&sense_at),
+                &mut out,
+            );
+            let tpdo = out
+                .iter()
+                .find(|f| matches!(Cob::of(f), Cob::Tpdo1(_)))
+                .map(|f| Tpdo1::decode(f).unwrap())
+                .expect("a TPDO1 for every SYNC");
+            if k > 20 {
+                let off = (tpdo.position_actual - at(grid)).abs();
+                assert!(
+                    off <= 3,
+                    "SYNC {k}, {late} µs late: sampled {off} counts off"
+                );
+                worst = worst.max(off);
+            }
+        }
+        assert!(
+            worst >= 1,
+            "the late SYNCs were sampled on the grid to the count"
+        );
     }
 
     #[test]

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use canbus::{Bus, BusSpec};
-use proto::canopen::{CanFrame, Cob};
+use proto::canopen::CanFrame;
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, watch};
 
@@ -353,7 +353,6 @@ fn step_loop(
     let mut next = Instant::now() + period;
     // A frame that arrived after the step being run: it waits for its own.
     let mut early: Option<(Instant, CanFrame)> = None;
-    let mut sync_clock = SyncClock::default();
     while !stop.load(Ordering::Acquire) {
         let now = Instant::now();
         if next > now {
@@ -382,16 +381,12 @@ fn step_loop(
                     early = Some((at, frame));
                     break;
                 }
-                if Cob::of(&frame) == Cob::Sync {
-                    // The plant is at the end of the step scheduled one
-                    // period before `next`.
-                    let sampled = sync_clock.on_sync(at);
-                    let plant_at = next.checked_sub(period).unwrap_or(next);
-                    let offset = signed_seconds(sampled, plant_at).clamp(-0.01, 0.01);
-                    sim.on_frame_sampled(&frame, offset, &mut out);
-                } else {
-                    sim.on_frame(&frame, &mut out);
-                }
+                // The plant is at the end of the step scheduled one period
+                // before `next`; each drive's clock puts a SYNC on its grid
+                // from this arrival (see `Drive::on_frame_at`).
+                let plant_at = next.checked_sub(period).unwrap_or(next);
+                let offset = signed_seconds(at, plant_at).clamp(-0.01, 0.01);
+                sim.on_frame_at(&frame, offset, &mut out);
             }
             sim.step(&mut out);
         }
@@ -405,102 +400,11 @@ fn step_loop(
     }
 }
 
-/// The drives' clock locked to the SYNCs: real drives latch their encoders
-/// at the SYNC instant their clocks expect, one SYNC period apart, whatever
-/// delay the frame met on its way. Here the frames meet the scheduler's
-/// delays of two processes, so each SYNC's sampling instant is put on the
-/// grid this clock keeps: the expected instant, corrected by a small share
-/// of the arrival's deviation from it.
-#[derive(Debug, Default)]
-struct SyncClock {
-    /// The instant the last SYNC was sampled at.
-    last: Option<Instant>,
-    /// The SYNC period, s; 0 until two SYNCs came.
-    period: f64,
-}
-
-impl SyncClock {
-    /// Share of an arrival's deviation from the grid the phase follows.
-    const PHASE_GAIN: f64 = 0.05;
-    /// Share of it the period follows.
-    const PERIOD_GAIN: f64 = 0.002;
-    /// SYNCs further than this many periods off the grid restart the clock.
-    const RELOCK_PERIODS: f64 = 20.0;
-
-    /// The sampling instant of a SYNC that arrived at `at`.
-    fn on_sync(&mut self, at: Instant) -> Instant {
-        let Some(last) = self.last else {
-            self.last = Some(at);
-            return at;
-        };
-        let since = signed_seconds(at, last);
-        if self.period <= 0.0 {
-            if since > 50e-6 && since < 0.1 {
-                self.period = since;
-            }
-            self.last = Some(at);
-            return at;
-        }
-        // Periods since the last SYNC (a late producer skips some), at least one.
-        let periods = (since / self.period).round().max(1.0);
-        if periods > Self::RELOCK_PERIODS || since < -Self::RELOCK_PERIODS * self.period {
-            self.last = Some(at);
-            return at;
-        }
-        let expected = since_to(last, periods * self.period);
-        let error = signed_seconds(at, expected);
-        self.period += Self::PERIOD_GAIN * error / periods;
-        let sampled = since_to(expected, Self::PHASE_GAIN * error);
-        self.last = Some(sampled);
-        sampled
-    }
-}
-
 /// `a − b` in seconds, either sign.
 fn signed_seconds(a: Instant, b: Instant) -> f64 {
     if a >= b {
         (a - b).as_secs_f64()
     } else {
         -(b - a).as_secs_f64()
-    }
-}
-
-/// `t` moved by `s` seconds, either sign.
-fn since_to(t: Instant, s: f64) -> Instant {
-    if s >= 0.0 {
-        t + Duration::from_secs_f64(s)
-    } else {
-        t.checked_sub(Duration::from_secs_f64(-s)).unwrap_or(t)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_sync_clock_puts_late_syncs_back_on_the_grid() {
-        let t0 = Instant::now();
-        let p = 0.002;
-        let mut c = SyncClock::default();
-        let mut last = t0;
-        for k in 0..200u32 {
-            // Every 10th SYNC arrives 0.9 ms late; every 37th slot is skipped.
-            if k % 37 == 36 {
-                continue;
-            }
-            let late = if k % 10 == 9 { 0.0009 } else { 0.0001 };
-            let at = since_to(t0, f64::from(k) * p + late);
-            last = c.on_sync(at);
-            if k > 50 {
-                let off = signed_seconds(last, since_to(t0, f64::from(k) * p));
-                assert!(
-                    (0.0..0.0003).contains(&off),
-                    "SYNC {k} sampled {off} s off the grid"
-                );
-            }
-        }
-        assert!((c.period - p).abs() < 2e-5, "{}", c.period);
-        assert!(last > t0);
     }
 }

@@ -5,7 +5,7 @@
 
 use kinematics::{rpy_from_rotation, Assembly, Payload};
 use nalgebra::Vector3;
-use proto::canopen::{CanFrame, Cob};
+use proto::canopen::CanFrame;
 use proto::hmi::TcpPose;
 use proto::sim::{
     FaultRequest, ForceRequest, ObstacleRequest, PayloadRequest, PlantJoint, PlantState,
@@ -87,35 +87,35 @@ impl Simulator {
         }
     }
 
-    /// Feeds one frame from the bus to every drive; their answers go to `out`.
+    /// Feeds one frame from the bus to every drive as it stands after the
+    /// last step; their answers go to `out`.
     pub fn on_frame(&mut self, frame: &CanFrame, out: &mut Vec<CanFrame>) {
+        self.on_frame_at(frame, 0.0, out);
+    }
+
+    /// Feeds one frame that arrived `arrival_offset_s` seconds after the
+    /// last step to every drive; their answers go to `out`. A drive samples
+    /// a SYNC's positions at the instant its clock puts the SYNC at,
+    /// carrying the plant along its velocity there.
+    pub fn on_frame_at(
+        &mut self,
+        frame: &CanFrame,
+        arrival_offset_s: f64,
+        out: &mut Vec<CanFrame>,
+    ) {
         self.frames_in += 1;
-        for d in &mut self.drives {
+        let arrival_us = self.now as f64 + arrival_offset_s * 1e6;
+        let plant = &self.plant;
+        for (i, d) in self.drives.iter_mut().enumerate() {
             let node = d.node();
             if self.injector.drop_incoming(node) {
                 continue;
             }
             let start = out.len();
-            d.on_frame(frame, self.now, out);
+            let sense_at = |offset: f64| plant.sense_at(i, offset);
+            d.on_frame_at(frame, self.now, arrival_us, Some(&sense_at), out);
             self.injector.filter_outgoing(node, out, start);
         }
-    }
-
-    /// Takes in one frame from the bus like [`Simulator::on_frame`]; a SYNC
-    /// is sampled `sample_offset_s` seconds from the plant's current time,
-    /// the instant the drives' clocks, locked to the SYNC period, put it at.
-    pub fn on_frame_sampled(
-        &mut self,
-        frame: &CanFrame,
-        sample_offset_s: f64,
-        out: &mut Vec<CanFrame>,
-    ) {
-        if Cob::of(frame) == Cob::Sync && sample_offset_s != 0.0 {
-            for (i, d) in self.drives.iter_mut().enumerate() {
-                d.latch_sense(self.plant.sense_at(i, sample_offset_s));
-            }
-        }
-        self.on_frame(frame, out);
     }
 
     /// Advances one fixed step; frames the drives send on their own (heartbeats, EMCY) go to `out`.
@@ -281,7 +281,7 @@ impl Simulator {
 mod tests {
     use super::*;
     use proto::canopen::{
-        counts_to_rad, rad_to_counts, sync_frame, NmtCommand, NmtState, Rpdo1, Tpdo1,
+        counts_to_rad, rad_to_counts, sync_frame, Cob, NmtCommand, NmtState, Rpdo1, Tpdo1,
     };
 
     /// Runs a minimal master against the simulator for `cycles` 2 ms bus cycles.
