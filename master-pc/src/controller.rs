@@ -439,10 +439,14 @@ impl Controller {
                         threshold_mnm: (c.threshold * 1e3) as i32,
                     });
                 }
-                Some(Verdict::Unreliable(why)) => {
+                // With the collision stop off nothing in position control
+                // depends on the estimate, so it stops nothing by being
+                // unknown; lost feedback is motion-ctrl's `drive_lost`.
+                Some(Verdict::Unreliable(why)) if guided || self.collision.armed() => {
                     self.supervisor
                         .protective_stop(Cause::EstimateUnreliable(why));
                 }
+                Some(Verdict::Unreliable(_)) => {}
                 None => {}
             }
         }
@@ -1211,6 +1215,30 @@ mod tests {
         let mut c = enabled_at(&q);
         run(&mut c);
         assert_eq!(c.state(), OperatorState::ProtectiveStop, "position control");
+        // With the collision stop off the estimate is only reported: its
+        // being unknown stops nothing.
+        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
+        let mut c = Controller::new(
+            Arc::new(a.clone()),
+            Planner::new(&a),
+            [f64::INFINITY; MAX_JOINTS],
+        );
+        let sp = *c.setpoints();
+        c.update(
+            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, &q)),
+            DT,
+        );
+        c.command(ControlOp::Enable).unwrap();
+        for _ in 0..2 {
+            let sp = *c.setpoints();
+            c.update(
+                LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &q)),
+                DT,
+            );
+        }
+        assert_eq!(c.state(), OperatorState::Enabled);
+        run(&mut c);
+        assert_eq!(c.state(), OperatorState::Enabled, "collision stop off");
         let mut c = enabled_at(&q);
         c.command(ControlOp::SetMode(
             parse(&SetMode {
