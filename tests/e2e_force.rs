@@ -40,8 +40,12 @@ fn norm(v: &[f64]) -> f64 {
     v.iter().map(|x| x * x).sum::<f64>().sqrt()
 }
 
+/// Free motion at full speed must not read as a collision. Joint 2's
+/// maximum here was 4.6–21.9 N·m (median 10.6, six runs) while drive-sim
+/// dated each SYNC's sample on a second clock of its own, which took a SYNC
+/// over half a period late for the next; with one clock per drive it was
+/// 3.5–6.0 N·m (median 4.1, six runs alternating in one session).
 #[test]
-#[ignore = "joint 2's observer estimate still trips the default collision stop now and then at full speed on this VM (21.9 N·m against 18.9 in a fresh-clone CI run, after a TPDO1 sampled far off its instant); open in the master issue; run with --ignored"]
 fn table1_poses_at_full_speed_do_not_trip_the_default_collision_stop() {
     let sys = System::start_with(30, DEFAULT);
     let (mut link, _) = enabled_operator(&sys, 500.0);
