@@ -349,8 +349,17 @@ impl Controller {
 
     /// One cycle: takes in what the transaction brought back, advances the
     /// supervisor and the planner by `dt` seconds, and computes the next
-    /// setpoints. No I/O, no allocation.
+    /// setpoints ([`Controller::take_in`], then [`Controller::plan`]). No
+    /// I/O, no allocation.
     pub fn update(&mut self, input: LinkInput<'_>, dt: f64) -> &Setpoints {
+        self.take_in(input, dt);
+        self.plan(dt)
+    }
+
+    /// The first half of a cycle, as soon as the transaction is back: the
+    /// feedback into the supervisor and the observer, which may stop the
+    /// arm. No I/O, no allocation.
+    pub fn take_in(&mut self, input: LinkInput<'_>, dt: f64) {
         let n = self.dof;
         match input {
             LinkInput::Feedback(fb) => {
@@ -450,6 +459,14 @@ impl Controller {
                 None => {}
             }
         }
+    }
+
+    /// The second half, just before the next transaction: advances the
+    /// motion by `dt` seconds from the feedback last taken in and computes
+    /// the setpoints that transaction writes. A command that came in
+    /// between is in them. No I/O, no allocation.
+    pub fn plan(&mut self, dt: f64) -> &Setpoints {
+        let n = self.dof;
         if let Some(p) = &mut self.program {
             p.supervise(self.supervisor.state(), self.supervisor.fault());
         }
@@ -986,6 +1003,31 @@ mod tests {
         let b = c.update(LinkInput::Down, DT).sequence;
         assert_eq!(b, a.wrapping_add(1));
         assert_eq!(c.state(), OperatorState::Disconnected);
+    }
+
+    #[test]
+    fn a_move_commanded_between_cycles_is_in_the_next_setpoints_planned() {
+        // The cycle takes the feedback in when the transaction is back and
+        // plans just before the next one: a move that came in between moves
+        // the setpoints that next transaction writes (planning right after
+        // the feedback, as the cycle once did, put it a transaction later).
+        let q = [0.1, -0.2, 0.3, 0.0, 0.5, -0.6];
+        let mut c = enabled_at(&q);
+        let fb = feedback(c.setpoints(), Cia402State::OperationEnabled, &q);
+        c.take_in(LinkInput::Feedback(&fb), DT);
+        let before = *c.setpoints();
+        let mut target = q;
+        target[0] += 0.1;
+        c.command(ControlOp::MoveJ(MoveJ {
+            target: target.to_vec(),
+            speed: Some(0.5),
+        }))
+        .unwrap();
+        assert_eq!(*c.setpoints(), before, "nothing planned until plan()");
+        let sp = *c.plan(DT);
+        assert_eq!(sp.sequence, before.sequence.wrapping_add(1));
+        assert!(sp.velocity_ff[0] > 0, "{sp:?}");
+        assert!((1..6).all(|j| sp.velocity_ff[j] == 0), "{sp:?}");
     }
 
     #[test]

@@ -240,15 +240,16 @@ impl CycleTask {
 
             // Commands before the transaction, so that what they change in
             // the command word (an estop's quick stop) goes out in it.
-            let mut commanded = false;
             while let Ok(req) = self.commands.try_recv() {
                 let r = self.controller.command(req.op);
                 let _ = req.reply.send(r);
-                commanded = true;
             }
-            if commanded {
-                self.controller.refresh_command_word();
-            }
+            // The setpoints are computed now, just before they are written,
+            // from the feedback the last transaction brought: a command that
+            // came since is in this transaction, not the next one, and the
+            // feedback's way to a reaction is as short as before (taken in
+            // when it comes, acted on in the next transaction).
+            self.controller.plan(dt);
 
             let outcome = match link.as_mut() {
                 Some(ctx) => Some(self.transact(ctx, tx_timeout).await),
@@ -260,24 +261,24 @@ impl CycleTask {
                     // Backoff resets only once motion-ctrl really answers, so a
                     // server that accepts but hangs is not hammered every cycle.
                     backoff = INITIAL_BACKOFF;
-                    self.controller.update(LinkInput::Feedback(&fb), dt);
+                    self.controller.take_in(LinkInput::Feedback(&fb), dt);
                 }
                 Some(Outcome::Exception(code)) => {
                     tracing::warn!(
                         code,
                         "motion-ctrl answered the cycle's FC23 with a Modbus exception"
                     );
-                    self.controller.update(LinkInput::Exception(code), dt);
+                    self.controller.take_in(LinkInput::Exception(code), dt);
                 }
                 Some(Outcome::Lost(why)) => {
                     tracing::warn!("{why}; reconnecting to motion-ctrl");
                     link = None;
                     next_attempt = Instant::now() + backoff;
                     backoff = (backoff * 2).min(MAX_BACKOFF);
-                    self.controller.update(LinkInput::Down, dt);
+                    self.controller.take_in(LinkInput::Down, dt);
                 }
                 None => {
-                    self.controller.update(LinkInput::Down, dt);
+                    self.controller.take_in(LinkInput::Down, dt);
                 }
             }
             self.publish();
