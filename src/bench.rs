@@ -643,8 +643,19 @@ async fn system_rows(
         );
     }
 
-    // Request → first RPDO1 that carries it.
+    // Request → first RPDO1 that carries it. The jerk-limited start moves
+    // joint 1 less than a count for tens of milliseconds, so the first RPDO1
+    // whose target moved comes that much later whatever the chain does; the
+    // second figure takes out the profile's own time to that count (the
+    // planner run alone from the master's held target, read by Modbus), which
+    // leaves what the tiers add.
+    let paper = kinematics::Assembly::builtin("paper-6dof")?;
+    let mut modbus = {
+        use tokio_modbus::prelude::*;
+        tcp::connect_slave(a.modbus.parse()?, Slave(1)).await?
+    };
     let mut lat = Vec::new();
+    let mut added = Vec::new();
     for i in 0..reps {
         let base = c.with(|s| s.telemetry.clone()).unwrap_or_default();
         let q: Vec<f64> = base["joints"]
@@ -654,6 +665,12 @@ async fn system_rows(
         let mut target = q.clone();
         target[0] += if i % 2 == 0 { 0.05 } else { -0.05 };
         let before = last_rpdo_target(&seen, 1);
+        let held = {
+            use tokio_modbus::client::Reader;
+            let r = modbus.read_holding_registers(10, 2).await??;
+            f64::from(((u32::from(r[0]) << 16) | u32::from(r[1])) as i32) * 1e-6
+        };
+        spread_phase(i).await;
         let t = Instant::now();
         if request(&c, "move_j", json!({"target": target, "speed": 0.5}))
             .await
@@ -669,7 +686,17 @@ async fn system_rows(
                 && proto::canopen::Rpdo1::decode(f).is_ok_and(|r| Some(r.target_position) != before)
         });
         if let Some(at) = changed {
-            lat.push(at.duration_since(t).as_secs_f64() * 1e3);
+            let ms = at.duration_since(t).as_secs_f64() * 1e3;
+            lat.push(ms);
+            let mut from = q.clone();
+            from[0] = held;
+            if let Some(profile) = profile_first_count(&paper, &from, &target, 0.5) {
+                // The master's first setpoint of a move is the profile one
+                // cycle on (where the arm is to be when it takes effect), so
+                // a chain without latency would put the count on the bus a
+                // cycle before the profile reaches it.
+                added.push(ms - (profile - MASTER_PERIOD_S) * 1e3);
+            }
         }
         ensure_enabled(&c).await?;
     }
@@ -680,15 +707,23 @@ async fn system_rows(
         reps,
         "≤ 2 cycles (4 ms) p99 to the first RPDO carrying the motion",
     );
+    latency_row(
+        rows,
+        "the same less the profile's own time to that count (less a cycle of the master's lead): what the tiers add",
+        added,
+        reps,
+        "≤ 2 cycles (4 ms) p99 to the first RPDO carrying the motion",
+    );
 
     // A request → the first RPDO1 that carries it, without a motion profile in
     // between: disable, then `enable` changes the controlword at once.
     let mut lat = Vec::new();
-    for _ in 0..reps {
+    for i in 0..reps {
         request(&c, "disable", json!({})).await?;
         wait_state(&c, "disabled", Duration::from_secs(10)).await?;
         tokio::time::sleep(Duration::from_millis(50)).await;
         let before = last_rpdo(&seen, 1).map(|r| r.controlword);
+        spread_phase(i).await;
         let t = Instant::now();
         if request(&c, "enable", json!({})).await.is_err() {
             // A stop during the enable (see the safety row): recover, try the next.
@@ -718,7 +753,8 @@ async fn system_rows(
         .map_or(6, Vec::len)
         .max(1);
     let mut lat = Vec::new();
-    for _ in 0..reps {
+    for i in 0..reps {
+        spread_phase(i).await;
         let t = Instant::now();
         request(&c, "estop", json!({})).await?;
         let mut last = None;
@@ -1085,6 +1121,47 @@ fn latency_row(rows: &mut Vec<Row>, what: &str, lat: Vec<f64>, reps: usize, targ
     );
 }
 
+/// The master's cycle, s.
+const MASTER_PERIOD_S: f64 = 0.002;
+
+/// Waits a different share of a master cycle before request `i`'s sending:
+/// a request sent right after a telemetry message, as each one would be
+/// here, meets the master's cycle always in the same phase. The shares step
+/// by the golden ratio, so any run of them covers the cycle evenly. A spin
+/// that yields: tokio's timer has a millisecond grain.
+async fn spread_phase(i: usize) {
+    let share = (i as f64 * 0.618_033_988_749_895).fract();
+    let until = Instant::now() + Duration::from_secs_f64(share * MASTER_PERIOD_S);
+    while Instant::now() < until {
+        tokio::task::yield_now().await;
+    }
+}
+
+/// When a `move_j` from `from` to `target` at `speed`, run by master-pc's
+/// planner alone, first moves joint 1's target to another encoder count, s
+/// (0.1 ms steps); `None` if it never does within 2 s.
+fn profile_first_count(
+    assembly: &kinematics::Assembly,
+    from: &[f64],
+    target: &[f64],
+    speed: f64,
+) -> Option<f64> {
+    use proto::canopen::rad_to_counts;
+    let mut planner = master_pc::planner::Planner::new(assembly);
+    planner.hold_at(from);
+    planner.move_j(target, Some(speed)).ok()?;
+    let start = rad_to_counts(from[0]);
+    let mut out = master_pc::planner::Setpoint {
+        q: [0.0; proto::modbus::MAX_JOINTS],
+        dq: [0.0; proto::modbus::MAX_JOINTS],
+    };
+    let dt = 1e-4;
+    (1..=20_000).find_map(|k| {
+        planner.step(dt, &mut out);
+        (rad_to_counts(out.q[0]) != start).then_some(f64::from(k) * dt)
+    })
+}
+
 fn last_rpdo(seen: &Seen, node: u32) -> Option<proto::canopen::Rpdo1> {
     seen.lock()
         .expect("not poisoned")
@@ -1205,5 +1282,28 @@ mod tests {
         assert_eq!((p50, p99, n), (0.0001, 0.001, 100.0));
         assert_eq!(bucket_quantiles(&h(5, 10, 10), &h(5, 10, 10), "x"), None);
         assert_eq!(bucket_quantiles("", &h(1, 1, 1), "x"), None);
+    }
+
+    #[test]
+    fn the_profile_alone_takes_tens_of_milliseconds_to_move_joint_1_a_count() {
+        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
+        // Joint 1 on a count's centre: its target moves when it has gone half a count.
+        let centre = proto::canopen::counts_to_rad(proto::canopen::rad_to_counts(0.3));
+        let from = [centre, -0.6, 1.2, 0.2, 0.7, -0.4];
+        let mut to = from;
+        to[0] += 0.05;
+        let half = profile_first_count(&a, &from, &to, 0.5).unwrap();
+        let full = profile_first_count(&a, &from, &to, 1.0).unwrap();
+        assert!((0.005..0.05).contains(&half), "{half} s");
+        assert!(full < half, "{full} s at full speed, {half} s at half");
+        // Starting just short of a count boundary, the first count comes sooner.
+        let edge = centre + 0.49 * 1.2e-5;
+        let mut from_edge = from;
+        from_edge[0] = edge;
+        let mut to_edge = from_edge;
+        to_edge[0] += 0.05;
+        let soon = profile_first_count(&a, &from_edge, &to_edge, 0.5).unwrap();
+        assert!(soon < half, "{soon} s from the edge, {half} s from a count");
+        assert_eq!(profile_first_count(&a, &from, &from, 0.5), None);
     }
 }
