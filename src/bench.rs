@@ -299,21 +299,79 @@ fn proc_usage(pid: u32) -> Option<(f64, f64)> {
 /// Frames seen on the bus with the time they arrived.
 type Seen = Arc<Mutex<Vec<(Instant, proto::canopen::CanFrame)>>>;
 
-fn listen(bus: &str) -> anyhow::Result<(Seen, tokio::task::JoinHandle<()>)> {
-    let spec: canbus::BusSpec = bus.parse()?;
-    let b = canbus::Bus::open(&spec).context("cannot open the bench's bus listener")?;
-    let seen: Seen = Arc::default();
-    let s = seen.clone();
-    let task = tokio::spawn(async move {
-        while let Ok(f) = b.recv().await {
-            let id = f.can_id & 0x7FF;
-            // RPDO1 and TPDO1 of every node: what the latencies are read from.
-            if (0x181..=0x188).contains(&id) || (0x201..=0x208).contains(&id) {
-                s.lock().expect("not poisoned").push((Instant::now(), f));
-            }
+/// The bus listener, on a thread and runtime of its own so that the
+/// measuring code, which waits by sleeping, never delays its timestamps.
+struct Listener {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for Listener {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
         }
+    }
+}
+
+fn listen(bus: &str) -> anyhow::Result<(Seen, Listener)> {
+    let spec: canbus::BusSpec = bus.parse()?;
+    let seen: Seen = Arc::default();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (opened_tx, opened_rx) = std::sync::mpsc::channel();
+    let (s, halt) = (seen.clone(), stop.clone());
+    let thread = std::thread::spawn(move || {
+        let rt = match tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            Ok(rt) => rt,
+            Err(e) => {
+                let _ = opened_tx.send(Err(anyhow::anyhow!("the listener's runtime: {e}")));
+                return;
+            }
+        };
+        rt.block_on(async move {
+            let b = match canbus::Bus::open(&spec) {
+                Ok(b) => {
+                    let _ = opened_tx.send(Ok(()));
+                    b
+                }
+                Err(e) => {
+                    let _ =
+                        opened_tx
+                            .send(Err(anyhow::Error::new(e)
+                                .context("cannot open the bench's bus listener")));
+                    return;
+                }
+            };
+            while !halt.load(std::sync::atomic::Ordering::Acquire) {
+                let f = match tokio::time::timeout(Duration::from_millis(100), b.recv()).await {
+                    Err(_) => continue,
+                    Ok(Err(_)) => break,
+                    Ok(Ok(f)) => f,
+                };
+                let id = f.can_id & 0x7FF;
+                // RPDO1 and TPDO1 of every node: what the latencies are read from.
+                if (0x181..=0x188).contains(&id) || (0x201..=0x208).contains(&id) {
+                    // Stamped before the lock: a search holding it must not date the frame.
+                    let at = Instant::now();
+                    s.lock().expect("not poisoned").push((at, f));
+                }
+            }
+        });
     });
-    Ok((seen, task))
+    opened_rx
+        .recv()
+        .context("the bench's bus listener ended before it opened the bus")??;
+    Ok((
+        seen,
+        Listener {
+            stop,
+            thread: Some(thread),
+        },
+    ))
 }
 
 async fn request(c: &Client, op: &str, args: Value) -> anyhow::Result<Value> {
@@ -789,7 +847,7 @@ async fn system_rows(
     );
     collision_rows(reps, &stack, &c, &seen, rows).await?;
     fan_out_rows(quick, &stack, &c, &seen, rows).await?;
-    listener.abort();
+    drop(listener);
     drop(c);
     tokio::task::block_in_place(|| drop(stack));
     Ok(())
@@ -1184,13 +1242,17 @@ fn first_after(
 ) -> Option<Instant> {
     let deadline = Instant::now() + within;
     loop {
-        if let Some(at) = seen
-            .lock()
-            .expect("not poisoned")
-            .iter()
-            .find(|(at, f)| *at >= t && pred(f))
-            .map(|(at, _)| *at)
-        {
+        let found = {
+            let frames = seen.lock().expect("not poisoned");
+            // In arrival order: start at the first frame from `t` on, not at
+            // the first of a run that has seen hundreds of thousands.
+            let from = frames.partition_point(|(at, _)| *at < t);
+            frames[from..]
+                .iter()
+                .find(|(_, f)| pred(f))
+                .map(|(at, _)| *at)
+        };
+        if let Some(at) = found {
             return Some(at);
         }
         if Instant::now() > deadline {
