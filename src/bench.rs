@@ -615,7 +615,7 @@ async fn system_rows(
     let d = |a: &str, b: &str, name: &str| {
         metric(b, name).unwrap_or(f64::NAN) - metric(a, name).unwrap_or(f64::NAN)
     };
-    // motion-ctrl's histogram ends at 5 ms: a quantile past it reads NaN there.
+    // The cycles' histograms end at 5 ms: a quantile past it reads NaN there.
     let us = |t: &str, name: &str| match metric(t, name) {
         Some(v) if v.is_finite() => format!("{:.0}", v * 1e6),
         Some(_) => "> 5000".to_string(),
@@ -653,6 +653,18 @@ async fn system_rows(
             100.0 * metric(&m1, "modarm_motion_ctrl_bus_load_ratio").unwrap_or(f64::NAN)
         ),
         "≤ 70 %",
+    );
+    row(
+        rows,
+        "master cycle 2 ms",
+        "period jitter p50 / p99 / p99.9 since start",
+        format!(
+            "{} / {} / {} µs",
+            us(&p1, "modarm_master_period_jitter_p50_seconds"),
+            us(&p1, "modarm_master_period_jitter_p99_seconds"),
+            us(&p1, "modarm_master_period_jitter_p999_seconds")
+        ),
+        "as motion-ctrl's (p99 ≤ 200 µs)",
     );
     row(
         rows,

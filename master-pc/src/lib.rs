@@ -276,7 +276,7 @@ impl MasterPc {
                 "collision stop on"
             );
         }
-        let metrics = Arc::new(Metrics::default());
+        let metrics = Arc::new(Metrics::new(Duration::from_micros(self.config.cycle_us)));
         let controller = Controller::new(
             self.assembly.clone(),
             Planner::new(&self.assembly),

@@ -4,6 +4,7 @@ use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use std::time::Duration;
 
 use proto::metrics::Exposition;
+use proto::timing::CycleTiming;
 
 /// Upper bounds of the Modbus latency histogram, seconds.
 pub const LATENCY_BOUNDS_S: [f64; 9] = [
@@ -55,10 +56,9 @@ impl Histogram {
 /// Every counter of master-pc.
 #[derive(Debug, Default)]
 pub struct Metrics {
-    /// Master cycles run.
-    pub cycles: AtomicU64,
-    /// Cycles that started more than one period late.
-    pub deadline_misses: AtomicU64,
+    /// The master cycle's count, deadline misses, period jitter and
+    /// lateness, kept as motion-ctrl keeps its bus cycle's.
+    pub timing: CycleTiming,
     /// FC23 transactions answered with feedback.
     pub modbus_transactions: AtomicU64,
     /// Transactions that failed in transport (connection lost, bad frame).
@@ -92,17 +92,20 @@ pub struct Metrics {
 }
 
 impl Metrics {
+    /// Zeroed counters for a master cycle of `period`.
+    pub fn new(period: Duration) -> Self {
+        Self {
+            timing: CycleTiming::new(period),
+            ..Self::default()
+        }
+    }
+
     /// The Prometheus text body.
     pub fn render(&self, link_up: bool, state_code: u8) -> String {
         let mut e = Exposition::new();
         let c = |a: &AtomicU64| a.load(Relaxed);
-        e.counter("modarm_master_cycles_total", "Master cycles run.", c(&self.cycles))
-            .counter(
-                "modarm_master_deadline_misses_total",
-                "Master cycles that started more than one period late.",
-                c(&self.deadline_misses),
-            )
-            .counter(
+        self.timing.render(&mut e, "modarm_master", "master cycle");
+        e.counter(
                 "modarm_master_modbus_transactions_total",
                 "FC23 transactions answered with feedback.",
                 c(&self.modbus_transactions),
@@ -197,7 +200,7 @@ mod tests {
         m.modbus_latency.observe(Duration::from_micros(50));
         m.modbus_latency.observe(Duration::from_micros(700));
         m.modbus_latency.observe(Duration::from_secs(1));
-        m.cycles.store(7, Relaxed);
+        m.timing.cycles.store(7, Relaxed);
         let s = m.render(true, 2);
         assert!(s.contains("modarm_master_cycles_total 7\n"));
         assert!(s.contains("modarm_master_modbus_latency_seconds_bucket{le=\"0.0001\"} 1\n"));

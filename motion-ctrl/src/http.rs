@@ -90,56 +90,8 @@ async fn metrics(State(state): State<HttpState>) -> impl IntoResponse {
     let s = *lock(&image.summary);
     let c = &image.counters;
     let get = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
-    let seconds = |us: Option<u64>| us.map_or(f64::NAN, |us| us as f64 * 1e-6);
+    t.render(&mut e, "modarm_motion_ctrl", "bus cycle");
     e.counter(
-        "modarm_motion_ctrl_cycles_total",
-        "Bus cycles run.",
-        get(&t.cycles),
-    )
-    .counter(
-        "modarm_motion_ctrl_deadline_misses_total",
-        "Bus cycles that started more than half a period late, and periods skipped.",
-        t.misses(),
-    )
-    .histogram(
-        "modarm_motion_ctrl_period_jitter_seconds",
-        "Deviation of each bus cycle's period from the nominal period.",
-        &t.jitter.cumulative_buckets(),
-        t.jitter.sum_seconds(),
-        t.jitter.count(),
-    );
-    for (name, q) in [("p50", 0.5), ("p99", 0.99), ("p999", 0.999)] {
-        e.gauge(
-            &format!("modarm_motion_ctrl_period_jitter_{name}_seconds"),
-            "Period jitter since start at this quantile, rounded up to the µs (NaN before two cycles or past 5 ms).",
-            seconds(t.jitter.quantile_us(q)),
-        );
-    }
-    e.gauge(
-        "modarm_motion_ctrl_period_jitter_max_seconds",
-        "Largest period jitter since start.",
-        t.jitter.max().as_secs_f64(),
-    )
-    .histogram(
-        "modarm_motion_ctrl_lateness_seconds",
-        "How late each bus cycle started against its deadline.",
-        &t.lateness.cumulative_buckets(),
-        t.lateness.sum_seconds(),
-        t.lateness.count(),
-    );
-    for (name, q) in [("p50", 0.5), ("p99", 0.99), ("p999", 0.999)] {
-        e.gauge(
-            &format!("modarm_motion_ctrl_lateness_{name}_seconds"),
-            "Lateness since start at this quantile, rounded up to the µs (NaN before the first cycle or past 5 ms).",
-            seconds(t.lateness.quantile_us(q)),
-        );
-    }
-    e.gauge(
-        "modarm_motion_ctrl_max_lateness_seconds",
-        "Largest lateness of a cycle against its deadline.",
-        t.lateness.max().as_secs_f64(),
-    )
-    .counter(
         "modarm_motion_ctrl_setpoint_limited_total",
         "Times a joint's setpoint jumped beyond its speed or acceleration limit and was ramped instead.",
         s.limited_events,

@@ -25,7 +25,7 @@ pub mod receiver;
 pub mod register_map;
 pub mod sdo_client;
 pub mod sync_producer;
-pub mod timing;
+pub use proto::timing;
 
 use std::future::Future;
 use std::net::SocketAddr;

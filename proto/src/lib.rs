@@ -10,6 +10,7 @@ pub mod hmi;
 pub mod metrics;
 pub mod modbus;
 pub mod sim;
+pub mod timing;
 pub mod vcan;
 
 /// Default TCP/UDP ports of the services (DESIGN.md §1).

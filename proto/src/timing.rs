@@ -1,4 +1,4 @@
-//! Cycle timing: deadline-miss accounting, the period-jitter and lateness histograms of the SYNC producer.
+//! Cycle timing of a fixed-period loop: deadline-miss accounting, the period-jitter and lateness histograms (motion-ctrl's bus cycle, master-pc's master cycle).
 //!
 //! The cycle thread is the only writer and the metrics handler the reader, so
 //! every field is an atomic: the thread never waits for a reader and a reader
@@ -7,6 +7,8 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
+
+use crate::metrics::Exposition;
 
 /// Upper bounds of the Prometheus jitter histogram buckets, in microseconds.
 pub const JITTER_BUCKETS_US: [u64; 14] = [
@@ -129,6 +131,13 @@ pub struct CycleTiming {
     pub lateness: MicrosHistogram,
 }
 
+impl Default for CycleTiming {
+    /// Statistics for the design's 2 ms cycle.
+    fn default() -> Self {
+        Self::new(Duration::from_millis(2))
+    }
+}
+
 impl CycleTiming {
     /// Statistics for a loop of `period`.
     pub fn new(period: Duration) -> Self {
@@ -154,14 +163,26 @@ impl CycleTiming {
     /// A cycle that starts more than half a period late is a missed deadline
     /// (the definition); every whole period skipped is one more.
     pub fn record(&self, deadline: Duration, start: Duration) -> u32 {
+        self.take(deadline, start, true)
+    }
+
+    /// Records a cycle like [`CycleTiming::record`] for a loop that runs the
+    /// cycles it owes back to back instead of skipping them: each cycle over
+    /// half a period late is one miss, and a stall of k periods is about k.
+    pub fn record_catching_up(&self, deadline: Duration, start: Duration) {
+        self.take(deadline, start, false);
+    }
+
+    fn take(&self, deadline: Duration, start: Duration, skips: bool) -> u32 {
         self.cycles.fetch_add(1, Ordering::Relaxed);
         let late = start.saturating_sub(deadline);
         self.lateness.record(late);
         let late_ns = late.as_nanos().min(u128::from(u64::MAX)) as u64;
         let behind = (late_ns / self.period_ns).min(u64::from(u32::MAX)) as u32;
         if late_ns > self.period_ns / 2 {
+            let misses = if skips { behind.max(1) } else { 1 };
             self.deadline_misses
-                .fetch_add(u64::from(behind.max(1)), Ordering::Relaxed);
+                .fetch_add(u64::from(misses), Ordering::Relaxed);
         }
         let start_ns = start.as_nanos().min(u128::from(u64::MAX - 1)) as u64;
         let prev = self.previous_start.swap(start_ns + 1, Ordering::Relaxed);
@@ -176,6 +197,67 @@ impl CycleTiming {
     /// Deadline misses so far.
     pub fn misses(&self) -> u64 {
         self.deadline_misses.load(Ordering::Relaxed)
+    }
+
+    /// Writes the loop's metrics as `{prefix}_cycles_total`,
+    /// `{prefix}_deadline_misses_total`, `{prefix}_period_jitter_seconds`
+    /// (with `_p50`/`_p99`/`_p999`/`_max` gauges), `{prefix}_lateness_seconds`
+    /// (with its quantiles) and `{prefix}_max_lateness_seconds`; `cycle` names
+    /// the loop's cycle in the help texts ("bus cycle").
+    pub fn render(&self, e: &mut Exposition, prefix: &str, cycle: &str) {
+        let seconds = |us: Option<u64>| us.map_or(f64::NAN, |us| us as f64 * 1e-6);
+        let mut first = cycle.chars();
+        let title: String = first
+            .next()
+            .map_or(String::new(), |c| c.to_uppercase().chain(first).collect());
+        e.counter(
+            &format!("{prefix}_cycles_total"),
+            &format!("{title}s run."),
+            self.cycles.load(Ordering::Relaxed),
+        )
+        .counter(
+            &format!("{prefix}_deadline_misses_total"),
+            &format!("{title}s that started more than half a period late, and periods skipped."),
+            self.misses(),
+        )
+        .histogram(
+            &format!("{prefix}_period_jitter_seconds"),
+            &format!("Deviation of each {cycle}'s period from the nominal period."),
+            &self.jitter.cumulative_buckets(),
+            self.jitter.sum_seconds(),
+            self.jitter.count(),
+        );
+        for (name, q) in [("p50", 0.5), ("p99", 0.99), ("p999", 0.999)] {
+            e.gauge(
+                &format!("{prefix}_period_jitter_{name}_seconds"),
+                "Period jitter since start at this quantile, rounded up to the µs (NaN before two cycles or past 5 ms).",
+                seconds(self.jitter.quantile_us(q)),
+            );
+        }
+        e.gauge(
+            &format!("{prefix}_period_jitter_max_seconds"),
+            "Largest period jitter since start.",
+            self.jitter.max().as_secs_f64(),
+        )
+        .histogram(
+            &format!("{prefix}_lateness_seconds"),
+            &format!("How late each {cycle} started against its deadline."),
+            &self.lateness.cumulative_buckets(),
+            self.lateness.sum_seconds(),
+            self.lateness.count(),
+        );
+        for (name, q) in [("p50", 0.5), ("p99", 0.99), ("p999", 0.999)] {
+            e.gauge(
+                &format!("{prefix}_lateness_{name}_seconds"),
+                "Lateness since start at this quantile, rounded up to the µs (NaN before the first cycle or past 5 ms).",
+                seconds(self.lateness.quantile_us(q)),
+            );
+        }
+        e.gauge(
+            &format!("{prefix}_max_lateness_seconds"),
+            &format!("Largest lateness of a {cycle} against its deadline."),
+            self.lateness.max().as_secs_f64(),
+        );
     }
 }
 
@@ -236,6 +318,19 @@ mod tests {
             (0, 1, 2, 2, 3)
         );
         assert!((t.jitter.sum_seconds() - 4.5e-3).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_loop_that_catches_up_counts_one_miss_per_late_cycle() {
+        let t = CycleTiming::new(us(2000));
+        t.record_catching_up(us(0), us(0));
+        // A 7 ms stall, then the owed cycles back to back, 100 µs apart.
+        for (k, start) in [(1, 9_000), (2, 9_100), (3, 9_200), (4, 9_300), (5, 10_100)] {
+            t.record_catching_up(us(2000 * k), us(start));
+        }
+        // 7.0, 5.1, 3.2 and 1.3 ms late: four misses; 0.1 ms: none.
+        assert_eq!(t.misses(), 4);
+        assert_eq!(t.lateness.max(), us(7000));
     }
 
     #[test]
