@@ -16,7 +16,9 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::assembly::Assembly;
-use crate::subproblems::{phase, rot, rotation, sp1, sp3, sp4, trig_sc, Angle, UnitAxis, EPS};
+use crate::subproblems::{
+    phase, rot, rotation, sp1, sp3, sp4, trig_pairs, Angle, Pending, UnitAxis, EPS,
+};
 
 /// Where two or more lines `(point, unit direction)` meet, if they do.
 pub(crate) fn meet(lines: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Vector3<f64>> {
@@ -83,6 +85,10 @@ pub(crate) struct SphericalWrist {
     /// the first: joint 5 is square to joints 4 and 6, which are in line
     /// at θ = 0.
     flip: bool,
+    /// Tests: take the closed form's angles one at a time with the
+    /// scalar `atan2`, as before the batches.
+    #[cfg(test)]
+    scalar_atan2: bool,
 }
 
 /// `a·cos θ + b·sin θ = c0 − ‖v‖²/2` for joint 3's angle θ: everything but
@@ -317,6 +323,8 @@ impl SphericalWrist {
                 inv_n2: 1.0 / n.norm_squared(),
             },
             flip: square(&h[3], &h[4]) && square(&h[4], &h[5]) && parallel(&h[3], &h[5]),
+            #[cfg(test)]
+            scalar_atan2: false,
         })
     }
 
@@ -343,19 +351,34 @@ impl SphericalWrist {
         // the plane the parallel joints move in (subproblem 4).
         let h0p = ax[0].dot(&p16);
         let pp = p16 - h[0] * h0p;
-        let (phi0, r0) = phase(ax[1].dot(&pp), ax[1].dot(&h[0].cross(&p16)));
+        let (a0, b0) = (ax[1].dot(&pp), ax[1].dot(&h[0].cross(&p16)));
+        let r0 = (a0 * a0 + b0 * b0).sqrt();
+        let inv0 = if r0 > 0.0 { 1.0 / r0 } else { 0.0 };
         let c0 = self.d - self.h10 * h0p;
-        let (t0s, k0) = trig_sc(r0, phi0, c0).unwrap_or_else(|| {
-            // Wrist centre on the base axis: keep the seed's base angle.
-            let (s, c) = crate::trig::sin_cos(-seed[0]);
-            ([(-seed[0], s, c); 2], 1)
-        });
+        // Every angle below is `atan2` of a pair the closed form finds
+        // (or a sum of such), and no step needs the angle itself, only
+        // its sine and cosine: each pass collects its pairs and takes
+        // their `atan2` together, several lanes per instruction.
+        let (t0s, k0) = match trig_pairs(r0, (b0 * inv0, a0 * inv0), c0) {
+            Some((sc, k, (dy, dx))) => {
+                let [phi0, d0] = self.atan2s([b0, dy], [a0, dx]);
+                (
+                    [(phi0 + d0, sc[0].0, sc[0].1), (phi0 - d0, sc[1].0, sc[1].1)],
+                    k,
+                )
+            }
+            None => {
+                // Wrist centre on the base axis: keep the seed's base angle.
+                let (s, c) = crate::trig::sin_cos(-seed[0]);
+                ([(-seed[0], s, c); 2], 1)
+            }
+        };
         // The arm configurations (shoulder × elbow, at most 4), then each
         // one's wrist, in separate passes: one configuration is a long
         // chain of dependent steps, and passes let the processor overlap
         // the configurations' chains instead of running them one by one.
         // Each shoulder: the wrist centre and the two wrist directions
-        // after the base turn, and the elbow angles.
+        // after the base turn, and the elbow angles (φ ± δ, δ per shoulder).
         let mut elbows = [(
             (-0.0, 0.0, 1.0),
             Vector3::zeros(),
@@ -364,27 +387,46 @@ impl SphericalWrist {
             (0.0, 0.0, 1.0),
         ); 4];
         let mut count = 0;
-        for &(t0, s0, c0) in &t0s[..k0] {
+        let (mut dy, mut dx) = ([0.0; 2], [1.0; 2]);
+        // Which shoulder's δ each configuration takes, and its sign.
+        let mut delta = [(0, 1.0); 4];
+        for (m, &(t0, s0, c0)) in t0s[..k0].iter().enumerate() {
             let v = ax[0].rot(s0, c0, &p16) - self.p12;
             let (t1, u1) = (ax[0].rot(s0, c0, &t6), ax[0].rot(s0, c0, &u6));
             // Position matching in plane 1: the elbow triangle.
-            let Some((q2s, k2)) = trig_sc(elbow.r, elbow.phi, elbow.c0 - v.norm_squared() / 2.0)
-            else {
+            let (phi, half) = ((elbow.phi.1, elbow.phi.2), v.norm_squared() / 2.0);
+            let Some((q2s, k2, (y, x))) = trig_pairs(elbow.r, phi, elbow.c0 - half) else {
                 continue;
             };
-            for &q2 in &q2s[..k2] {
-                elbows[count] = ((t0, s0, c0), v, t1, u1, q2);
+            (dy[m], dx[m]) = (y, x);
+            for (j, &(s2, c2)) in q2s[..k2].iter().enumerate() {
+                elbows[count] = ((t0, s0, c0), v, t1, u1, (0.0, s2, c2));
+                delta[count] = (m, if j == 0 { 1.0 } else { -1.0 });
                 count += 1;
             }
         }
+        let d2 = self.atan2s(dy, dx);
+        for (e, &(m, sign)) in elbows[..count].iter_mut().zip(&delta) {
+            e.4 .0 = elbow.phi.0 + sign * d2[m];
+        }
         let mut arms = [(Vector3::zeros(), Vector3::zeros(), [(0.0, 0.0, 1.0); 3]); 4];
-        for (&((t0, s0, c0), v, t1, u1, (q2, s2, c2)), arm) in elbows[..count].iter().zip(&mut arms)
+        let (mut y1, mut x1, mut solved1) = ([0.0; 4], [1.0; 4], [false; 4]);
+        for (i, (&((t0, s0, c0), v, t1, u1, q2), arm)) in
+            elbows[..count].iter().zip(&mut arms).enumerate()
         {
+            let (_, s2, c2) = q2;
             let reach = self.p23 + ax[2].rot(s2, c2, &self.p34);
-            let (q1, s1, c1) = ax[1].sp1_sc(&reach, &v).unwrap_or_else(|| {
-                let (s, c) = crate::trig::sin_cos(seed[1]);
-                (seed[1], s, c)
-            });
+            let q1 = match ax[1].sp1_yx(&reach, &v) {
+                Some((y, x, s, c)) => {
+                    (y1[i], x1[i], solved1[i]) = (y, x, true);
+                    (0.0, s, c)
+                }
+                None => {
+                    let (s, c) = crate::trig::sin_cos(seed[1]);
+                    (seed[1], s, c)
+                }
+            };
+            let (_, s1, c1) = q1;
             // Joints 2 and 3 are parallel: one turn of their sum, whose
             // sine and cosine follow from theirs.
             let s2s = self.s12 * s2;
@@ -392,22 +434,98 @@ impl SphericalWrist {
             let target = ax[1].rot(-ss, cs, &t1);
             let w0 = ax[1].rot(-ss, cs, &u1);
             // θ1 = −t0: its sine changes sign.
-            *arm = (target, w0, [(-t0, -s0, c0), (q1, s1, c1), (q2, s2, c2)]);
+            *arm = (target, w0, [(-t0, -s0, c0), q1, q2]);
         }
-        let mut pairs = [([((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2], 0, false); 4];
-        for (arm, pair) in arms[..count].iter().zip(&mut pairs) {
+        let q1s = self.atan2s(y1, x1);
+        for ((arm, &q1), &solved) in arms[..count].iter_mut().zip(&q1s).zip(&solved1) {
+            if solved {
+                arm.2[1].0 = q1;
+            }
+        }
+        // Every configuration's wrist pairs (θ4, θ5), their angles in one
+        // batch: lane `8·j + 2·i + m` is configuration i's pair j's joint
+        // 4 + m. With the free flip each configuration has one pair.
+        let mut pairs = [WristPairs::NONE; 4];
+        let (mut yw, mut xw) = ([0.0; 16], [1.0; 16]);
+        for (i, (arm, pair)) in arms[..count].iter().zip(&mut pairs).enumerate() {
             *pair = self.wrist_pairs(&arm.0, seed);
+            for (j, p) in pair.pending.iter().enumerate() {
+                for (m, &(y, x)) in p.iter().enumerate() {
+                    (yw[8 * j + 2 * i + m], xw[8 * j + 2 * i + m]) = (y, x);
+                }
+            }
         }
-        for (arm, pair) in arms[..count].iter().zip(&pairs) {
-            self.wrist_roll(pair, &arm.1, arm.2, seed, out);
+        let qw = if self.flip {
+            let (y, x) = (first(&yw), first(&xw));
+            let mut q = [0.0; 16];
+            q[..8].copy_from_slice(&self.atan2s::<8>(y, x));
+            q
+        } else {
+            self.atan2s(yw, xw)
+        };
+        for (i, pair) in pairs[..count].iter_mut().enumerate() {
+            if pair.taken {
+                continue;
+            }
+            for (j, (q3, q4)) in pair.angles.iter_mut().enumerate() {
+                (q3.0, q4.0) = (qw[8 * j + 2 * i], qw[8 * j + 2 * i + 1]);
+            }
         }
+        // The flange roll of every configuration's pairs (subproblem 1
+        // that takes `u` to `w0` after the arm and the pair's turns), in
+        // one batch: lane `4·j + i` is configuration i's pair j.
+        let mut rolls = [[(0.0, 0.0, 1.0); 2]; 4];
+        let (mut y5, mut x5, mut solved5) = ([0.0; 8], [1.0; 8], [false; 8]);
+        for (i, (arm, pair)) in arms[..count].iter().zip(&pairs).enumerate() {
+            for (j, &((_, s3, c3), (_, s4, c4))) in pair.angles[..pair.count].iter().enumerate() {
+                let w = ax[4].rot(-s4, c4, &ax[3].rot(-s3, c3, &arm.1));
+                rolls[i][j] = match ax[5].sp1_yx(&self.u.v, &w) {
+                    Some((y, x, s, c)) => {
+                        (y5[4 * j + i], x5[4 * j + i], solved5[4 * j + i]) = (y, x, true);
+                        (0.0, s, c)
+                    }
+                    None => {
+                        let (s, c) = crate::trig::sin_cos(seed[5]);
+                        (seed[5], s, c)
+                    }
+                };
+            }
+        }
+        let q5s = if self.flip {
+            let (y, x) = (first(&y5), first(&x5));
+            let mut q = [0.0; 8];
+            q[..4].copy_from_slice(&self.atan2s::<4>(y, x));
+            q
+        } else {
+            self.atan2s(y5, x5)
+        };
+        for (i, ((arm, pair), roll)) in arms[..count].iter().zip(&pairs).zip(&rolls).enumerate() {
+            for (j, (&angles, &(mut q5))) in pair.angles[..pair.count].iter().zip(roll).enumerate()
+            {
+                if solved5[4 * j + i] {
+                    q5.0 = q5s[4 * j + i];
+                }
+                Self::push(arm.2, angles, q5, pair.flip, out);
+            }
+        }
+    }
+
+    /// `atan2` of each lane: [`crate::trig::atan2_lanes`], or in tests
+    /// that ask for it the scalar `atan2` the closed form used before the
+    /// batches, to compare the two.
+    #[inline(always)]
+    fn atan2s<const N: usize>(&self, y: [f64; N], x: [f64; N]) -> [f64; N] {
+        #[cfg(test)]
+        if self.scalar_atan2 {
+            return std::array::from_fn(|i| crate::trig::atan2(y[i], x[i]));
+        }
+        crate::trig::atan2_lanes(y, x)
     }
 
     /// The wrist's forearm and wrist angles for one arm configuration
     /// whose remaining rotation R36 takes the flange axis to `target`:
-    /// attitude matching in plane 2 (subproblem 2). Returns the pairs
-    /// (θ4, θ5), how many, and whether the second candidate is the free
-    /// flip of the first.
+    /// attitude matching in plane 2 (subproblem 2). The angles come back
+    /// pending (see [`WristPairs`]) unless the wrist is aligned.
     #[inline]
     fn wrist_pairs(&self, target: &Vector3<f64>, seed: &[f64]) -> WristPairs {
         let h = &self.h;
@@ -424,7 +542,7 @@ impl SphericalWrist {
         // are solved (and either failing means a free angle).
         let mut flip = false;
         let found = if g2 <= EPS * EPS {
-            solve(base).map(|one| [one, one]).map(|p| (p, 1))
+            solve(base).map(|one| ([one, one], 1))
         } else {
             let g = g2.sqrt();
             match solve(base + wr.n * g) {
@@ -436,71 +554,82 @@ impl SphericalWrist {
                 None => None,
             }
         };
-        let (pairs, count) = found.unwrap_or_else(|| {
-            // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
-            let (s3, c3) = crate::trig::sin_cos(seed[3]);
-            let t = self.ax[3].rot(-s3, c3, target);
-            let q4 = self.ax[4].sp1_sc(&h[5], &t).unwrap_or_else(|| {
-                let (s, c) = crate::trig::sin_cos(seed[4]);
-                (seed[4], s, c)
-            });
-            ([((seed[3], s3, c3), q4); 2], 1)
+        if let Some((p, count)) = found {
+            let pend = |(y3, x3, s3, c3): Pending, (y4, x4, s4, c4): Pending| {
+                (((0.0, s3, c3), (0.0, s4, c4)), [(y3, x3), (y4, x4)])
+            };
+            let (one, two) = (pend(p[0].0, p[0].1), pend(p[1].0, p[1].1));
+            return WristPairs {
+                angles: [one.0, two.0],
+                pending: [one.1, two.1],
+                count,
+                flip,
+                taken: false,
+            };
+        }
+        // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
+        let (s3, c3) = crate::trig::sin_cos(seed[3]);
+        let t = self.ax[3].rot(-s3, c3, target);
+        let q4 = self.ax[4].sp1_sc(&h[5], &t).unwrap_or_else(|| {
+            let (s, c) = crate::trig::sin_cos(seed[4]);
+            (seed[4], s, c)
         });
-        (pairs, count, flip)
-    }
-
-    /// θ4 and θ5 that take `target` and h6 to `c` (subproblem 1 twice).
-    /// Inlined: a call would spill every live register (none survive a
-    /// call in the x86-64 ABI), once per arm configuration.
-    #[inline(always)]
-    fn wrist_angles(&self, target: &Vector3<f64>, c: &Vector3<f64>) -> Option<(Angle, Angle)> {
-        let wr = &self.wrist;
-        Some((wr.k1.sp1_sc(target, c)?, wr.k2.sp1_sc(&self.h[5], c)?))
-    }
-
-    /// The candidates of one arm configuration `arm` (its angles with
-    /// their sines and cosines) from its wrist pairs: the flange roll
-    /// (subproblem 1) that takes `u` to `w0` after the arm and the pair's
-    /// turns. Each candidate goes out with the sine and cosine of every
-    /// angle; the flip's follow by sign changes (θ + π negates both, −θ
-    /// the sine).
-    #[inline]
-    fn wrist_roll(
-        &self,
-        &(pairs, count, flip): &WristPairs,
-        w0: &Vector3<f64>,
-        arm: [Angle; 3],
-        seed: &[f64],
-        out: &mut Candidates,
-    ) {
-        let ax = &self.ax;
-        let [(q0, s0, c0), (q1, s1, c1), (q2, s2, c2)] = arm;
-        for &((q3, s3, c3), (q4, s4, c4)) in &pairs[..count] {
-            let w = ax[4].rot(-s4, c4, &ax[3].rot(-s3, c3, w0));
-            let (q5, s5, c5) = ax[5].sp1_sc(&self.u.v, &w).unwrap_or_else(|| {
-                let (s, c) = crate::trig::sin_cos(seed[5]);
-                (seed[5], s, c)
-            });
-            out.push(
-                [q0, q1, q2, q3, q4, q5],
-                [(s0, c0), (s1, c1), (s2, c2), (s3, c3), (s4, c4), (s5, c5)],
-            );
-            if flip {
-                let pi = std::f64::consts::PI;
-                out.push(
-                    [q0, q1, q2, q3 + pi, -q4, q5 + pi],
-                    [
-                        (s0, c0),
-                        (s1, c1),
-                        (s2, c2),
-                        (-s3, -c3),
-                        (-s4, c4),
-                        (-s5, -c5),
-                    ],
-                );
-            }
+        WristPairs {
+            angles: [((seed[3], s3, c3), q4); 2],
+            taken: true,
+            ..WristPairs::NONE
         }
     }
+
+    /// θ4 and θ5 that take `target` and h6 to `c` (subproblem 1 twice),
+    /// their `atan2` still to take. Inlined: a call would spill every live
+    /// register (none survive a call in the x86-64 ABI), once per arm
+    /// configuration.
+    #[inline(always)]
+    fn wrist_angles(&self, target: &Vector3<f64>, c: &Vector3<f64>) -> Option<(Pending, Pending)> {
+        let wr = &self.wrist;
+        Some((wr.k1.sp1_yx(target, c)?, wr.k2.sp1_yx(&self.h[5], c)?))
+    }
+
+    /// The candidate of an arm configuration `arm` (its angles with their
+    /// sines and cosines), a wrist pair and its flange roll, and with
+    /// `flip` the flipped one. Each candidate goes out with the sine and
+    /// cosine of every angle; the flip's follow by sign changes (θ + π
+    /// negates both, −θ the sine).
+    #[inline(always)]
+    fn push(
+        arm: [Angle; 3],
+        ((q3, s3, c3), (q4, s4, c4)): (Angle, Angle),
+        (q5, s5, c5): Angle,
+        flip: bool,
+        out: &mut Candidates,
+    ) {
+        let [(q0, s0, c0), (q1, s1, c1), (q2, s2, c2)] = arm;
+        out.push(
+            [q0, q1, q2, q3, q4, q5],
+            [(s0, c0), (s1, c1), (s2, c2), (s3, c3), (s4, c4), (s5, c5)],
+        );
+        if flip {
+            let pi = std::f64::consts::PI;
+            out.push(
+                [q0, q1, q2, q3 + pi, -q4, q5 + pi],
+                [
+                    (s0, c0),
+                    (s1, c1),
+                    (s2, c2),
+                    (-s3, -c3),
+                    (-s4, c4),
+                    (-s5, -c5),
+                ],
+            );
+        }
+    }
+}
+
+/// The first half of a batch of lanes.
+#[inline(always)]
+fn first<const N: usize, const H: usize>(lanes: &[f64; N]) -> [f64; H] {
+    std::array::from_fn(|i| lanes[i])
 }
 
 #[cfg(test)]
@@ -518,9 +647,31 @@ impl SphericalWrist {
     }
 }
 
-/// What [`SphericalWrist::wrist_pairs`] finds: up to two (θ4, θ5) pairs,
-/// how many, and whether the flip doubles them.
-type WristPairs = ([(Angle, Angle); 2], usize, bool);
+/// What [`SphericalWrist::wrist_pairs`] finds for one arm configuration.
+#[derive(Clone, Copy)]
+struct WristPairs {
+    /// Up to two (θ4, θ5), each with its sine and cosine; the angles are
+    /// 0 until the batch's `atan2` fills them in, unless `taken`.
+    angles: [(Angle, Angle); 2],
+    /// The `(y, x)` each angle of `angles` is `atan2` of.
+    pending: [[(f64, f64); 2]; 2],
+    /// How many pairs.
+    count: usize,
+    /// The flip (θ4 + π, −θ5, θ6 + π) doubles the pair.
+    flip: bool,
+    /// The angles are final (the aligned wrist's free choice).
+    taken: bool,
+}
+
+impl WristPairs {
+    const NONE: WristPairs = WristPairs {
+        angles: [((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2],
+        pending: [[(0.0, 1.0); 2]; 2],
+        count: 1,
+        flip: false,
+        taken: false,
+    };
+}
 
 impl Planar {
     fn find(axes: &[Axis], (r_home, p_home): (Matrix3<f64>, Vector3<f64>)) -> Option<Planar> {
@@ -699,5 +850,77 @@ mod tests {
             flips += usize::from(a.len == 8);
         }
         assert!(flips > 400, "only {flips} poses had eight candidates");
+    }
+
+    #[test]
+    fn batched_atan2_gives_the_scalar_path_s_solutions() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let opts = crate::IkOptions {
+            keep_outside_limits: true,
+            ..Default::default()
+        };
+        let (mut checked, mut solutions) = (0, 0);
+        for (arm, flip) in [
+            (Assembly::builtin("paper-6dof").unwrap(), true),
+            (Assembly::builtin("paper-6dof").unwrap(), false),
+            (skewed(false), true),
+            (skewed(true), true),
+        ] {
+            let Some(Decomposition::SphericalWrist(fast)) = arm.planes.clone() else {
+                panic!("{} has a spherical wrist", arm.name());
+            };
+            // The flip off solves both wrist pairs (16 and 8 lanes).
+            let fast = SphericalWrist {
+                flip: fast.flip && flip,
+                ..fast
+            };
+            let scalar = SphericalWrist {
+                scalar_atan2: true,
+                ..fast.clone()
+            };
+            let mut one = arm.clone();
+            one.planes = Some(Decomposition::SphericalWrist(fast));
+            let mut other = arm.clone();
+            other.planes = Some(Decomposition::SphericalWrist(scalar));
+            let (mut a, mut b) = (
+                crate::AnalyticSolutions::new(),
+                crate::AnalyticSolutions::new(),
+            );
+            for k in 0..3000 {
+                // Random configurations over several turns, the wrist near
+                // aligned and the wrist centre near the base axis now and
+                // then, and random seeds.
+                let mut q: Vec<f64> = (0..6).map(|_| rng.random_range(-4.0..4.0)).collect();
+                if k % 5 == 1 {
+                    q[4] = rng.random_range(-1e-6..1e-6);
+                }
+                let seed: Vec<f64> = (0..6).map(|_| rng.random_range(-3.5..3.5)).collect();
+                let target = arm.fk(&q);
+                assert!(one.ik_analytic_into(&target, &seed, &opts, &mut a));
+                assert!(other.ik_analytic_into(&target, &seed, &opts, &mut b));
+                let (sa, sb) = (a.solutions(), b.solutions());
+                assert_eq!(sa.len(), sb.len(), "{q:?} seed {seed:?}");
+                for (x, y) in sa.iter().zip(sb) {
+                    assert_eq!(x.within_limits, y.within_limits, "{q:?}");
+                    for i in 0..6 {
+                        assert!(
+                            (x.q[i] - y.q[i]).abs() <= 1e-12,
+                            "joint {i}: {:?} against {:?} for {q:?} seed {seed:?}",
+                            x.q,
+                            y.q
+                        );
+                    }
+                    assert!((x.position_error - y.position_error).abs() < 1e-12);
+                    assert!((x.orientation_error - y.orientation_error).abs() < 1e-12);
+                }
+                checked += 1;
+                solutions += sa.len();
+            }
+        }
+        assert!(
+            solutions > 6 * checked,
+            "{solutions} solutions for {checked} poses"
+        );
     }
 }

@@ -102,16 +102,23 @@ impl UnitAxis {
         }
     }
 
-    /// Subproblem 1 with the angle's sine and cosine (as [`sp1_sc`]).
+    /// Subproblem 1 with the angle and its sine and cosine (as [`sp1_yx`], the angle taken).
     #[inline(always)]
     pub(crate) fn sp1_sc(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Angle> {
+        let (y, x, s, c) = self.sp1_yx(p1, p2)?;
+        Some((crate::trig::atan2(y, x), s, c))
+    }
+
+    /// [`UnitAxis::sp1_sc`] with the angle left to take (as [`sp1_yx`]).
+    #[inline(always)]
+    pub(crate) fn sp1_yx(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Pending> {
         // The two components across the axis, in the order that makes
         // their 2-D cross product the turn about +e.
         let (a, b) = match self.shape {
             Shape::X => ((p1.y, p1.z), (p2.y, p2.z)),
             Shape::Y => ((p1.z, p1.x), (p2.z, p2.x)),
             Shape::Z => ((p1.x, p1.y), (p2.x, p2.y)),
-            Shape::General => return sp1_sc(&self.v, p1, p2),
+            Shape::General => return sp1_yx(&self.v, p1, p2),
         };
         let (na, nb) = (a.0 * a.0 + a.1 * a.1, b.0 * b.0 + b.1 * b.1);
         if na < EPS * EPS || nb < EPS * EPS {
@@ -119,7 +126,7 @@ impl UnitAxis {
         }
         let (y, x) = (self.sign * (a.0 * b.1 - a.1 * b.0), a.0 * b.0 + a.1 * b.1);
         let inv = 1.0 / (na * nb).sqrt();
-        Some((crate::trig::atan2(y, x), y * inv, x * inv))
+        Some((y, x, y * inv, x * inv))
     }
 
     /// `m·k`: a signed column of `m` for a coordinate axis.
@@ -148,37 +155,49 @@ impl UnitAxis {
 /// An angle with its sine and cosine: `(θ, sin θ, cos θ)`.
 pub(crate) type Angle = (f64, f64, f64);
 
-/// Solutions of `a·cos θ + b·sin θ = c` as [`trig`] gives them, each with
-/// its sine and cosine from the same square roots (no sine–cosine call).
-/// `phi` is `(atan2(b, a), b/r, a/r)` with `r = √(a² + b²)`, when the
-/// caller already knows it.
+/// An angle still to be taken, with its sine and cosine:
+/// `(y, x, sin θ, cos θ)` for `θ = atan2(y, x)`. The closed form collects
+/// these and takes the `atan2` of several at once ([`crate::trig::atan2_lanes`]).
+pub(crate) type Pending = (f64, f64, f64, f64);
+
+/// What [`trig_pairs`] finds: the solutions' `(sin θ, cos θ)`, how
+/// many, and δ's `(y, x)`.
+pub(crate) type TrigPairs = ([(f64, f64); 2], usize, (f64, f64));
+
+/// Solutions of `a·cos θ + b·sin θ = c` as [`trig`] gives them, as
+/// `φ ± δ` with `φ` the phase of `(a, b)`, whose sine and cosine are
+/// `phi = (b/r, a/r)` with `r = √(a² + b²)`: the sines and cosines of the
+/// solutions from the same square roots (no sine–cosine call), how many,
+/// and `(y, x)` with `δ = atan2(y, x)`, left for the caller to take with
+/// others. Where the line misses the circle the nearest point is `φ`
+/// (δ = 0) or `φ + π` (δ = π); at a tangent, `φ` alone.
 #[inline]
-pub(crate) fn trig_sc(r: f64, phi: Angle, c: f64) -> Option<([Angle; 2], usize)> {
+pub(crate) fn trig_pairs(r: f64, (sp, cp): (f64, f64), c: f64) -> Option<TrigPairs> {
     if r < EPS {
         return None;
     }
-    let (p, sp, cp) = phi;
     let x = c / r;
     if x.abs() > 1.0 {
-        let one = if x > 0.0 {
-            phi
+        return Some(if x > 0.0 {
+            ([(sp, cp); 2], 1, (0.0, 1.0))
         } else {
-            (p + std::f64::consts::PI, -sp, -cp)
-        };
-        return Some(([one, one], 1));
+            ([(-sp, -cp); 2], 1, (0.0, -1.0))
+        });
     }
     let sd = (1.0 - x * x).max(0.0).sqrt();
-    let d = crate::trig::atan2(sd, x);
-    if d < EPS {
-        return Some(([phi, phi], 1));
+    // δ = atan2(sd, x) < EPS, without the atan2 (sd ≥ 0; tan EPS = EPS
+    // to far below the last bit).
+    if sd < EPS * x {
+        return Some(([(sp, cp); 2], 1, (0.0, 1.0)));
     }
     // φ ± δ by the angle-sum identities.
     Some((
         [
-            (p + d, sp * x + cp * sd, cp * x - sp * sd),
-            (p - d, sp * x - cp * sd, cp * x + sp * sd),
+            (sp * x + cp * sd, cp * x - sp * sd),
+            (sp * x - cp * sd, cp * x + sp * sd),
         ],
         2,
+        (sd, x),
     ))
 }
 
@@ -227,9 +246,10 @@ pub(crate) fn sp1(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Opt
     Some(crate::trig::atan2(k.dot(&a.cross(&b)), a.dot(&b)))
 }
 
-/// [`sp1`] with the angle's sine and cosine (from one square root).
+/// [`sp1`] with the angle left to take, and its sine and cosine (from
+/// one square root).
 #[inline]
-pub(crate) fn sp1_sc(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Angle> {
+pub(crate) fn sp1_yx(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Pending> {
     let a = p1 - k * k.dot(p1);
     let b = p2 - k * k.dot(p2);
     let (na, nb) = (a.norm_squared(), b.norm_squared());
@@ -239,7 +259,7 @@ pub(crate) fn sp1_sc(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> 
     let (y, x) = (k.dot(&a.cross(&b)), a.dot(&b));
     // a and b are both across k, so x² + y² = |a|²·|b|².
     let inv = 1.0 / (na * nb).sqrt();
-    Some((crate::trig::atan2(y, x), y * inv, x * inv))
+    Some((y, x, y * inv, x * inv))
 }
 
 /// Subproblem 3: θ with `‖rot(k, θ)·p1 − p2‖ = d`. Returns the angles, how

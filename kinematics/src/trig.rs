@@ -1,4 +1,4 @@
-//! A fast sine–cosine pair for joint angles (a table of 128 points on the circle and short series) and a fast atan2 (fdlibm's kernel).
+//! A fast sine–cosine pair for joint angles (a table of 128 points on the circle and short series), a fast atan2 (fdlibm's kernel) and a branch-free atan2 over lanes that the compiler vectorises.
 //!
 //! `f64::sin_cos` costs about 14 ns here and forward kinematics needs one
 //! per joint; this one is several times cheaper and within a few ulp of
@@ -270,6 +270,73 @@ pub(crate) fn atan2(y: f64, x: f64) -> f64 {
     }
 }
 
+/// tan(π/8): above it (in the first octant) the reduction turns by π/4.
+const TAN_PI_8: f64 = 0.414_213_562_373_095_048_8;
+/// π/4 in two parts: `PIO4_HI` has 33 significant bits, so `k·PIO4_HI`
+/// is exact for the whole `k` of [`atan2_lanes`] (0 to 4).
+const PIO4_HI: f64 = PIO2_HI / 2.0;
+const PIO4_LO: f64 = PIO2_LO / 2.0;
+/// Above this either component falls back to the standard library (so
+/// that `a + b` in the reduction cannot overflow), as does NaN.
+const LANES_MAX: f64 = 1e300;
+
+/// `atan2(y[i], x[i])` for every lane, without a branch per lane, written
+/// so that the compiler evaluates two lanes per SSE2 instruction (baseline
+/// x86-64). Within 2 ulp of the standard library's (the tests measure it
+/// over quadrants, axes, signed zeros, tiny and huge magnitudes), with the
+/// same signed zeros and ±π; a batch with a non-finite component or one
+/// above 10³⁰⁰ falls back to the standard library for those lanes.
+///
+/// The octant is reduced by comparisons: with `a = min(|x|, |y|)` and
+/// `b = max(|x|, |y|)`, `atan(a/b)` is `atan(a/b)` below tan(π/8) and
+/// `π/4 + atan((a − b)/(a + b))` above (one division either way), so the
+/// kernel only sees |u| ≤ tan(π/8), inside the range of fdlibm's degree-11
+/// atan polynomial ([`AT`], |u| < 7/16). The quadrant then makes the
+/// result `k·π/4 ± atan(u)` for a whole `k` from 0 to 4, added in two parts
+/// so that the constant's rounding stays below the last bit, and the sign
+/// is y's (atan2 is odd in y, signed zeros included).
+#[inline(always)]
+pub(crate) fn atan2_lanes<const N: usize>(y: [f64; N], x: [f64; N]) -> [f64; N] {
+    let mut out = [0.0; N];
+    let mut ok = true;
+    for i in 0..N {
+        let (ay, ax) = (y[i].abs(), x[i].abs());
+        // `&`, not `&&`: no branch; false for NaN.
+        ok &= (ay <= LANES_MAX) & (ax <= LANES_MAX);
+        let swap = ay > ax;
+        let a = if swap { ax } else { ay };
+        let b = if swap { ay } else { ax };
+        let kb = if a > TAN_PI_8 * b { 1.0 } else { 0.0 };
+        // (a − b)/(a + b) or a/b, blended by arithmetic (kb·b is b or 0,
+        // exactly): as a select of two quotients the compiler would take
+        // both divisions. b = 0 only at the origin (a = 0 too): u = 0.
+        let num = a - kb * b;
+        let den = if b == 0.0 { 1.0 } else { b + kb * a };
+        let u = num / den;
+        // The first octant's angle is kb·π/4 + atan(u); the second's
+        // π/2 − that; across the y axis (x's sign bit) π − that.
+        let (k1, s1) = if swap { (2.0 - kb, -1.0) } else { (kb, 1.0) };
+        let xs = 1.0f64.copysign(x[i]);
+        let k = 2.0 - xs * (2.0 - k1);
+        let v = (xs * s1) * u;
+        let z = v * v;
+        let w = z * z;
+        let t1 = z * (AT[0] + w * (AT[2] + w * (AT[4] + w * (AT[6] + w * (AT[8] + w * AT[10])))));
+        let t2 = w * (AT[1] + w * (AT[3] + w * (AT[5] + w * (AT[7] + w * AT[9]))));
+        let atan_v = v - v * (t1 + t2);
+        let r = k * PIO4_HI + (k * PIO4_LO + atan_v);
+        out[i] = r.copysign(y[i]);
+    }
+    if !ok {
+        for i in 0..N {
+            if !(y[i].abs() <= LANES_MAX && x[i].abs() <= LANES_MAX) {
+                out[i] = y[i].atan2(x[i]);
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -308,5 +375,138 @@ mod tests {
             let (a, b) = (super::atan2(y, x), f64::atan2(y, x));
             assert!(a == b || (a.is_nan() && b.is_nan()));
         }
+    }
+
+    /// Units in the last place of `reference` by which `got` is off.
+    fn ulps(got: f64, reference: f64) -> f64 {
+        if got == reference {
+            return 0.0;
+        }
+        let r = reference.abs();
+        // The spacing of doubles at `reference` (2⁻¹⁰⁷⁴ among subnormals).
+        let ulp = if r < f64::MIN_POSITIVE {
+            f64::from_bits(1)
+        } else {
+            f64::from_bits(r.to_bits() & 0x7ff0_0000_0000_0000) * f64::EPSILON
+        };
+        (got - reference).abs() / ulp
+    }
+
+    /// Every lane of a batch of four against the standard library; the
+    /// worst error in ulp.
+    fn lanes_against_std(pairs: &[(f64, f64)]) -> f64 {
+        let mut worst: f64 = 0.0;
+        for chunk in pairs.chunks(4) {
+            let mut y = [0.5; 4];
+            let mut x = [0.25; 4];
+            for (i, &(a, b)) in chunk.iter().enumerate() {
+                (y[i], x[i]) = (a, b);
+            }
+            let got = super::atan2_lanes(y, x);
+            for i in 0..chunk.len() {
+                let want = y[i].atan2(x[i]);
+                if want.is_nan() {
+                    assert!(got[i].is_nan(), "atan2({}, {}) = {}", y[i], x[i], got[i]);
+                    continue;
+                }
+                // Same sign, zeros included.
+                assert_eq!(
+                    got[i].is_sign_negative(),
+                    want.is_sign_negative(),
+                    "atan2({:e}, {:e}): {:e} against {:e}",
+                    y[i],
+                    x[i],
+                    got[i],
+                    want
+                );
+                let e = ulps(got[i], want);
+                assert!(
+                    e <= 2.0,
+                    "atan2({:e}, {:e}): {:e} against {:e} ({e} ulp)",
+                    y[i],
+                    x[i],
+                    got[i],
+                    want
+                );
+                worst = worst.max(e);
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn atan2_lanes_is_within_2_ulp_of_the_standard_library() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut pairs = Vec::new();
+        // Around the circle at several radii, through every octant and
+        // both sides of each reduction's switch points.
+        for i in 0..100_000 {
+            let t = i as f64 * 6.4e-5 - 3.2;
+            for r in [1e-300, 1e-9, 0.3, 1.0, 7.0, 1e6, 1e299] {
+                pairs.push((r * t.sin(), r * t.cos()));
+            }
+        }
+        // Random components, random signs, magnitudes from 1e-310
+        // (subnormal) to 1e300 and ratios up to 10³⁰⁰ either way.
+        for _ in 0..400_000 {
+            let m = |rng: &mut rand_chacha::ChaCha8Rng| {
+                let e: f64 = rng.random_range(-310.0..300.0);
+                let s = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                s * rng.random_range(1.0..10.0) * 10f64.powf(e)
+            };
+            pairs.push((m(&mut rng), m(&mut rng)));
+            // Nearly equal magnitudes (the second reduction's a − b).
+            let a: f64 = rng.random_range(-1.0..1.0);
+            pairs.push((a, a * (1.0 + rng.random_range(-1e-6..1e-6))));
+            pairs.push((a * rng.random_range(0.41..0.42), -a));
+        }
+        // Axes, signed zeros, the origin, the diagonals, extremes and the
+        // fall-backs (non-finite, above 10³⁰⁰).
+        let specials = [
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            f64::from_bits(1),
+            -f64::from_bits(1),
+            f64::MIN_POSITIVE,
+            1e300,
+            -1e300,
+            1e301,
+            f64::MAX,
+            -f64::MAX,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ];
+        for &y in &specials {
+            for &x in &specials {
+                pairs.push((y, x));
+            }
+        }
+        let worst = lanes_against_std(&pairs);
+        eprintln!("worst {worst} ulp over {} pairs", pairs.len());
+        assert!(worst <= 2.0, "{worst}");
+        // The zeros and ±π exactly as the standard library gives them.
+        for (y, x) in [
+            (0.0, 1.0),
+            (-0.0, 1.0),
+            (0.0, -1.0),
+            (-0.0, -1.0),
+            (0.0, -0.0),
+            (-0.0, 0.0),
+        ] {
+            let got = super::atan2_lanes([y], [x])[0];
+            assert_eq!(got.to_bits(), y.atan2(x).to_bits(), "atan2({y}, {x})");
+        }
+        assert_eq!(
+            super::atan2_lanes([1.0], [1.0])[0],
+            std::f64::consts::FRAC_PI_4
+        );
+        assert_eq!(
+            super::atan2_lanes([1.0], [0.0])[0],
+            std::f64::consts::FRAC_PI_2
+        );
     }
 }
