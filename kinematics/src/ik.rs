@@ -821,12 +821,20 @@ impl Assembly {
         // and found earlier), counted without jumps (a sort's comparisons
         // of random distances are jumps the processor mispredicts), and
         // each solution is written once, in its place.
-        for i in 0..count {
-            let d = dists[i];
-            let mut place = 0;
-            for (j, &e) in dists.iter().enumerate() {
-                place += usize::from(e < d) + usize::from(e == d && j < i);
+        // All 8 places are counted at once, each comparison for two
+        // solutions per SSE2 instruction: written without `&&` and with
+        // the slot numbers as floats (baseline x86-64 has no 64-bit
+        // integer compare). One place at a time, the compiler kept one
+        // flag per comparison and spilled them to the stack.
+        const SLOTS: [f64; 8] = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0];
+        let mut places = [0u64; 8];
+        for (&e, &j) in dists.iter().zip(&SLOTS) {
+            for ((place, &d), &slot) in places.iter_mut().zip(&dists).zip(&SLOTS) {
+                *place += u64::from((e < d) | ((e == d) & (j < slot)));
             }
+        }
+        for i in 0..count {
+            let place = places[i] as usize;
             let k = accepted[i];
             let (pe, re) = errors[k];
             out.items[place] = AnalyticSolution {
