@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::assembly::{Assembly, Cols, MAX_JOINTS};
 use crate::jacobian::StackJacobian;
-use crate::planes::{Candidates, Pairs};
+use crate::planes::{Candidate, Candidates, Pairs, MAX_ANALYTIC};
 
 /// Which solver produced a result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -205,6 +205,73 @@ fn fold(q: f64, seed: f64, lo: f64, hi: f64) -> (f64, bool) {
         (true, _) => (down, true),
         (_, true) => (up, true),
         _ => ((q + PI).rem_euclid(TAU) - PI, false),
+    }
+}
+
+/// [`fold`] for every joint of a candidate at once, two joints per SSE2
+/// instruction, where the copy nearest the seed is inside the limits (the
+/// usual case); the other joints take [`fold`] itself.
+struct FoldLanes {
+    /// How many joints the arm has.
+    n: usize,
+    seed: [f64; MAX_ANALYTIC],
+    /// The limits with the fold's 1e-12 of slack; the slots past the
+    /// arm's joints (a candidate has 6) fold as unlimited.
+    lo: [f64; MAX_ANALYTIC],
+    hi: [f64; MAX_ANALYTIC],
+    /// The limits as they are, for [`fold`].
+    limits: [(f64, f64); MAX_ANALYTIC],
+}
+
+impl FoldLanes {
+    /// For an arm of at most [`MAX_ANALYTIC`] joints and a seed.
+    fn new(asm: &Assembly, seed: &[f64]) -> FoldLanes {
+        let mut lanes = FoldLanes {
+            n: asm.dof().min(MAX_ANALYTIC),
+            seed: [0.0; MAX_ANALYTIC],
+            lo: [f64::NEG_INFINITY; MAX_ANALYTIC],
+            hi: [f64::INFINITY; MAX_ANALYTIC],
+            limits: [(0.0, 0.0); MAX_ANALYTIC],
+        };
+        for (i, j) in asm.joints().iter().enumerate().take(lanes.n) {
+            lanes.seed[i] = seed[i];
+            (lanes.lo[i], lanes.hi[i]) = (j.lower - 1e-12, j.upper + 1e-12);
+            lanes.limits[i] = (j.lower, j.upper);
+        }
+        lanes
+    }
+
+    /// The candidate `c` folded into `out` as [`fold`] folds each joint;
+    /// returns a bit per joint inside its limits.
+    #[inline(always)]
+    fn fold_into(&self, c: &Candidate, out: &mut [f64; MAX_JOINTS]) -> u32 {
+        let mut settled = [false; MAX_ANALYTIC];
+        for i in 0..MAX_ANALYTIC {
+            let turns = (c[i] - self.seed[i]) * (1.0 / TAU);
+            // As in `fold`: adding 1.5·2⁵² rounds to a whole turn.
+            const ROUND: f64 = 6_755_399_441_055_744.0;
+            let base = c[i] - TAU * ((turns + ROUND) - ROUND);
+            // `&`, not `&&`: no branch; false for NaN.
+            settled[i] = (turns.abs() < 1e12) & (base >= self.lo[i]) & (base <= self.hi[i]);
+            // `+ 0.0` turns −0 into 0 for the printed tables.
+            out[i] = base + 0.0;
+        }
+        let mut bits = 0;
+        for (i, &s) in settled.iter().enumerate() {
+            bits |= u32::from(s) << i;
+        }
+        let all = (1u32 << self.n) - 1;
+        if bits & all != all {
+            // Outside the limits, or not finite: one joint at a time.
+            let settled = bits;
+            for i in (0..self.n).filter(|&i| settled & (1 << i) == 0) {
+                let (lo, hi) = self.limits[i];
+                let (v, ins) = fold(c[i], self.seed[i], lo, hi);
+                out[i] = v + 0.0;
+                bits |= u32::from(ins) << i;
+            }
+        }
+        bits & all
     }
 }
 
@@ -700,34 +767,13 @@ impl Assembly {
         // Bit i: joint i inside its limits (the fold knows).
         let mut inside = [0u32; 8];
         let mut finite = [false; 8];
-        // The limits once, out of the joints' records.
-        let mut limits = [(0.0, 0.0); MAX_JOINTS];
-        for (l, j) in limits.iter_mut().zip(self.joints()) {
-            *l = (j.lower, j.upper);
-        }
+        let lanes = FoldLanes::new(self, seed);
         for (k, c) in cands.iter().enumerate() {
-            // The limit bits are gathered in a local and stored once: a
-            // read-modify-write of `inside[k]` per joint would chain every
-            // joint's fold through memory. The folded angles go straight
-            // into `qs[k]`: gathered in a local array too, the copy read
-            // them back 16 bytes at a time over 8-byte stores, which the
-            // processor cannot forward (a stall per pair).
-            let mut bits = 0u32;
-            for i in 0..n {
-                // Candidates share their arm angles: an angle equal to the
-                // last candidate's folds the same.
-                if k > 0 && c[i].to_bits() == cands[k - 1][i].to_bits() {
-                    qs[k][i] = qs[k - 1][i];
-                    bits |= inside[k - 1] & (1 << i);
-                } else {
-                    let (lo, hi) = limits[i];
-                    let (v, ins) = fold(c[i], seed[i], lo, hi);
-                    // `+ 0.0` turns −0 into 0 for the printed tables.
-                    qs[k][i] = v + 0.0;
-                    bits |= u32::from(ins) << i;
-                }
-            }
-            inside[k] = bits;
+            // The folded angles go straight into `qs[k]`: gathered in a
+            // local array, the copy read them back 16 bytes at a time over
+            // 8-byte stores, which the processor cannot forward (a stall
+            // per pair).
+            inside[k] = lanes.fold_into(c, &mut qs[k]);
             finite[k] = qs[k][..n].iter().all(|v| v.is_finite());
         }
         // The sines and cosines the closed form took the angles from.
@@ -1094,5 +1140,63 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_fold_in_lanes_folds_as_fold_does() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let narrow = include_str!("../data/assemblies/paper-6dof.toml")
+            .replace("lower = -180.0", "lower = -100.0")
+            .replace("upper = 180.0", "upper = 60.0");
+        let arms = [
+            Assembly::builtin("paper-6dof").unwrap(),
+            Assembly::from_toml_str(&narrow, "narrow.toml", &crate::Catalog::builtin()).unwrap(),
+            Assembly::builtin("ref-4dof").unwrap(),
+            Assembly::builtin("ref-5dof").unwrap(),
+        ];
+        let mut slow = 0;
+        for arm in &arms {
+            let n = arm.dof();
+            for k in 0..20_000 {
+                let seed: Vec<f64> = (0..n).map(|_| rng.random_range(-7.0..7.0)).collect();
+                let mut c = [0.0; MAX_ANALYTIC];
+                for v in &mut c[..n] {
+                    *v = match k % 50 {
+                        0 => f64::NAN,
+                        1 => f64::INFINITY,
+                        2 => 1e13,
+                        3 => -0.0,
+                        _ => rng.random_range(-20.0..20.0),
+                    };
+                }
+                let mut out = [0.0; MAX_JOINTS];
+                let bits = FoldLanes::new(arm, &seed).fold_into(&c, &mut out);
+                for i in 0..n {
+                    let j = &arm.joints()[i];
+                    let (v, ins) = fold(c[i], seed[i], j.lower, j.upper);
+                    let v = v + 0.0;
+                    assert!(
+                        v.to_bits() == out[i].to_bits() || (v.is_nan() && out[i].is_nan()),
+                        "{} joint {i}: {} folded to {} against {v} (seed {})",
+                        arm.name(),
+                        c[i],
+                        out[i],
+                        seed[i]
+                    );
+                    assert_eq!(
+                        bits & (1 << i) != 0,
+                        ins,
+                        "{} joint {i}: {}",
+                        arm.name(),
+                        c[i]
+                    );
+                    slow += usize::from(!ins);
+                }
+                assert_eq!(bits >> n, 0);
+            }
+        }
+        // The narrow limits and the seeds far out take the one-joint path.
+        assert!(slow > 10_000, "{slow}");
     }
 }
