@@ -17,7 +17,7 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::assembly::Assembly;
 use crate::subproblems::{
-    phase, rot, rotation, sp1, sp3, sp4, trig_pairs, Angle, Pending, UnitAxis, EPS,
+    phase, rot, rotation, sp1, sp3, sp4, trig_pairs, unit_lanes, Angle, Pending, UnitAxis, EPS,
 };
 
 /// Where two or more lines `(point, unit direction)` meet, if they do.
@@ -409,22 +409,28 @@ impl SphericalWrist {
         for (e, &(m, sign)) in elbows[..count].iter_mut().zip(&delta) {
             e.4 .0 = elbow.phi.0 + sign * d2[m];
         }
+        // Each configuration's shoulder angle (subproblem 1), its angle,
+        // sine and cosine taken for all at once, then the wrist's two
+        // directions after the arm.
+        let (mut y1, mut x1, mut n1) = ([0.0; 4], [1.0; 4], [1.0; 4]);
+        let mut solved1 = [false; 4];
+        for (i, &(_, v, _, _, (_, s2, c2))) in elbows[..count].iter().enumerate() {
+            let reach = self.p23 + ax[2].rot(s2, c2, &self.p34);
+            if let Some((y, x, n)) = ax[1].sp1_yx(&reach, &v) {
+                (y1[i], x1[i], n1[i], solved1[i]) = (y, x, n, true);
+            }
+        }
+        let [q1s, s1s, c1s] = self.take::<4, 2>(&y1, &x1, &n1, false);
         let mut arms = [(Vector3::zeros(), Vector3::zeros(), [(0.0, 0.0, 1.0); 3]); 4];
-        let (mut y1, mut x1, mut solved1) = ([0.0; 4], [1.0; 4], [false; 4]);
-        for (i, (&((t0, s0, c0), v, t1, u1, q2), arm)) in
+        for (i, (&((t0, s0, c0), _, t1, u1, q2), arm)) in
             elbows[..count].iter().zip(&mut arms).enumerate()
         {
             let (_, s2, c2) = q2;
-            let reach = self.p23 + ax[2].rot(s2, c2, &self.p34);
-            let q1 = match ax[1].sp1_yx(&reach, &v) {
-                Some((y, x, s, c)) => {
-                    (y1[i], x1[i], solved1[i]) = (y, x, true);
-                    (0.0, s, c)
-                }
-                None => {
-                    let (s, c) = crate::trig::sin_cos(seed[1]);
-                    (seed[1], s, c)
-                }
+            let q1 = if solved1[i] {
+                (q1s[i], s1s[i], c1s[i])
+            } else {
+                let (s, c) = crate::trig::sin_cos(seed[1]);
+                (seed[1], s, c)
             };
             let (_, s1, c1) = q1;
             // Joints 2 and 3 are parallel: one turn of their sum, whose
@@ -436,75 +442,61 @@ impl SphericalWrist {
             // θ1 = −t0: its sine changes sign.
             *arm = (target, w0, [(-t0, -s0, c0), q1, q2]);
         }
-        let q1s = self.atan2s(y1, x1);
-        for ((arm, &q1), &solved) in arms[..count].iter_mut().zip(&q1s).zip(&solved1) {
-            if solved {
-                arm.2[1].0 = q1;
-            }
-        }
-        // Every configuration's wrist pairs (θ4, θ5), their angles in one
-        // batch: lane `8·j + 2·i + m` is configuration i's pair j's joint
-        // 4 + m. With the free flip each configuration has one pair.
+        // Every configuration's wrist pairs (θ4, θ5), their angles, sines
+        // and cosines in one batch: lane `8·j + 2·i + m` is configuration
+        // i's pair j's joint 4 + m. With the free flip each configuration
+        // has one pair, and only the first half is taken.
         let mut pairs = [WristPairs::NONE; 4];
-        let (mut yw, mut xw) = ([0.0; 16], [1.0; 16]);
+        let (mut yw, mut xw, mut nw) = ([0.0; 16], [1.0; 16], [1.0; 16]);
         for (i, (arm, pair)) in arms[..count].iter().zip(&mut pairs).enumerate() {
             *pair = self.wrist_pairs(&arm.0, seed);
             for (j, p) in pair.pending.iter().enumerate() {
-                for (m, &(y, x)) in p.iter().enumerate() {
-                    (yw[8 * j + 2 * i + m], xw[8 * j + 2 * i + m]) = (y, x);
+                for (m, &(y, x, n)) in p.iter().enumerate() {
+                    let l = 8 * j + 2 * i + m;
+                    (yw[l], xw[l], nw[l]) = (y, x, n);
                 }
             }
         }
-        let qw = if self.flip {
-            let (y, x) = (first(&yw), first(&xw));
-            let mut q = [0.0; 16];
-            q[..8].copy_from_slice(&self.atan2s::<8>(y, x));
-            q
-        } else {
-            self.atan2s(yw, xw)
-        };
+        let [qw, sw, cw] = self.take::<16, 8>(&yw, &xw, &nw, self.flip);
         for (i, pair) in pairs[..count].iter_mut().enumerate() {
             if pair.taken {
                 continue;
             }
             for (j, (q3, q4)) in pair.angles.iter_mut().enumerate() {
-                (q3.0, q4.0) = (qw[8 * j + 2 * i], qw[8 * j + 2 * i + 1]);
+                let l = 8 * j + 2 * i;
+                *q3 = (qw[l], sw[l], cw[l]);
+                *q4 = (qw[l + 1], sw[l + 1], cw[l + 1]);
             }
         }
         // The flange roll of every configuration's pairs (subproblem 1
         // that takes `u` to `w0` after the arm and the pair's turns), in
         // one batch: lane `4·j + i` is configuration i's pair j.
-        let mut rolls = [[(0.0, 0.0, 1.0); 2]; 4];
-        let (mut y5, mut x5, mut solved5) = ([0.0; 8], [1.0; 8], [false; 8]);
+        let (mut y5, mut x5, mut n5) = ([0.0; 8], [1.0; 8], [1.0; 8]);
+        let mut solved5 = [false; 8];
         for (i, (arm, pair)) in arms[..count].iter().zip(&pairs).enumerate() {
             for (j, &((_, s3, c3), (_, s4, c4))) in pair.angles[..pair.count].iter().enumerate() {
                 let w = ax[4].rot(-s4, c4, &ax[3].rot(-s3, c3, &arm.1));
-                rolls[i][j] = match ax[5].sp1_yx(&self.u.v, &w) {
-                    Some((y, x, s, c)) => {
-                        (y5[4 * j + i], x5[4 * j + i], solved5[4 * j + i]) = (y, x, true);
-                        (0.0, s, c)
-                    }
-                    None => {
-                        let (s, c) = crate::trig::sin_cos(seed[5]);
-                        (seed[5], s, c)
-                    }
+                if let Some((y, x, n)) = ax[5].sp1_yx(&self.u.v, &w) {
+                    let l = 4 * j + i;
+                    (y5[l], x5[l], n5[l], solved5[l]) = (y, x, n, true);
+                }
+            }
+        }
+        let [q5s, s5s, c5s] = self.take::<8, 4>(&y5, &x5, &n5, self.flip);
+        let mut rolls = [[(0.0, 0.0, 1.0); 2]; 4];
+        for (i, (pair, roll)) in pairs[..count].iter().zip(&mut rolls).enumerate() {
+            for (j, r) in roll[..pair.count].iter_mut().enumerate() {
+                let l = 4 * j + i;
+                *r = if solved5[l] {
+                    (q5s[l], s5s[l], c5s[l])
+                } else {
+                    let (s, c) = crate::trig::sin_cos(seed[5]);
+                    (seed[5], s, c)
                 };
             }
         }
-        let q5s = if self.flip {
-            let (y, x) = (first(&y5), first(&x5));
-            let mut q = [0.0; 8];
-            q[..4].copy_from_slice(&self.atan2s::<4>(y, x));
-            q
-        } else {
-            self.atan2s(y5, x5)
-        };
-        for (i, ((arm, pair), roll)) in arms[..count].iter().zip(&pairs).zip(&rolls).enumerate() {
-            for (j, (&angles, &(mut q5))) in pair.angles[..pair.count].iter().zip(roll).enumerate()
-            {
-                if solved5[4 * j + i] {
-                    q5.0 = q5s[4 * j + i];
-                }
+        for ((arm, pair), roll) in arms[..count].iter().zip(&pairs).zip(&rolls) {
+            for (&angles, &q5) in pair.angles[..pair.count].iter().zip(roll) {
                 Self::push(arm.2, angles, q5, pair.flip, out);
             }
         }
@@ -520,6 +512,31 @@ impl SphericalWrist {
             return std::array::from_fn(|i| crate::trig::atan2(y[i], x[i]));
         }
         crate::trig::atan2_lanes(y, x)
+    }
+
+    /// The angles, sines and cosines of pending lanes ([`Pending`]), all
+    /// `N`, or with `half` only the first `H = N/2` (the rest left 0).
+    #[inline(always)]
+    fn take<const N: usize, const H: usize>(
+        &self,
+        y: &[f64; N],
+        x: &[f64; N],
+        n: &[f64; N],
+        half: bool,
+    ) -> [[f64; N]; 3] {
+        if half {
+            let (y, x, n): ([f64; H], [f64; H], [f64; H]) = (first(y), first(x), first(n));
+            let (s, c) = unit_lanes(&y, &x, &n);
+            let q = self.atan2s(y, x);
+            let mut out = [[0.0; N]; 3];
+            for (o, h) in out.iter_mut().zip([q, s, c]) {
+                o[..H].copy_from_slice(&h);
+            }
+            out
+        } else {
+            let (s, c) = unit_lanes(y, x, n);
+            [self.atan2s(*y, *x), s, c]
+        }
     }
 
     /// The wrist's forearm and wrist angles for one arm configuration
@@ -555,16 +572,11 @@ impl SphericalWrist {
             }
         };
         if let Some((p, count)) = found {
-            let pend = |(y3, x3, s3, c3): Pending, (y4, x4, s4, c4): Pending| {
-                (((0.0, s3, c3), (0.0, s4, c4)), [(y3, x3), (y4, x4)])
-            };
-            let (one, two) = (pend(p[0].0, p[0].1), pend(p[1].0, p[1].1));
             return WristPairs {
-                angles: [one.0, two.0],
-                pending: [one.1, two.1],
+                pending: [[p[0].0, p[0].1], [p[1].0, p[1].1]],
                 count,
                 flip,
-                taken: false,
+                ..WristPairs::NONE
             };
         }
         // Wrist aligned (θ5 = 0): keep the seed's forearm roll.
@@ -650,11 +662,11 @@ impl SphericalWrist {
 /// What [`SphericalWrist::wrist_pairs`] finds for one arm configuration.
 #[derive(Clone, Copy)]
 struct WristPairs {
-    /// Up to two (θ4, θ5), each with its sine and cosine; the angles are
-    /// 0 until the batch's `atan2` fills them in, unless `taken`.
+    /// Up to two (θ4, θ5), each with its sine and cosine, once the batch
+    /// has taken them from `pending` (or `taken`).
     angles: [(Angle, Angle); 2],
-    /// The `(y, x)` each angle of `angles` is `atan2` of.
-    pending: [[(f64, f64); 2]; 2],
+    /// What each angle of `angles` is taken from.
+    pending: [[Pending; 2]; 2],
     /// How many pairs.
     count: usize,
     /// The flip (θ4 + π, −θ5, θ6 + π) doubles the pair.
@@ -666,7 +678,7 @@ struct WristPairs {
 impl WristPairs {
     const NONE: WristPairs = WristPairs {
         angles: [((0.0, 0.0, 1.0), (0.0, 0.0, 1.0)); 2],
-        pending: [[(0.0, 1.0); 2]; 2],
+        pending: [[(0.0, 1.0, 1.0); 2]; 2],
         count: 1,
         flip: false,
         taken: false,

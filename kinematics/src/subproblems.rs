@@ -102,14 +102,16 @@ impl UnitAxis {
         }
     }
 
-    /// Subproblem 1 with the angle and its sine and cosine (as [`sp1_yx`], the angle taken).
+    /// Subproblem 1 with the angle and its sine and cosine (as [`sp1_yx`], all taken).
     #[inline(always)]
     pub(crate) fn sp1_sc(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Angle> {
-        let (y, x, s, c) = self.sp1_yx(p1, p2)?;
-        Some((crate::trig::atan2(y, x), s, c))
+        let (y, x, nn) = self.sp1_yx(p1, p2)?;
+        let inv = 1.0 / nn.sqrt();
+        Some((crate::trig::atan2(y, x), y * inv, x * inv))
     }
 
-    /// [`UnitAxis::sp1_sc`] with the angle left to take (as [`sp1_yx`]).
+    /// [`UnitAxis::sp1_sc`] with the angle, its sine and cosine left to
+    /// take (as [`sp1_yx`]).
     #[inline(always)]
     pub(crate) fn sp1_yx(&self, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Pending> {
         // The two components across the axis, in the order that makes
@@ -125,8 +127,7 @@ impl UnitAxis {
             return None;
         }
         let (y, x) = (self.sign * (a.0 * b.1 - a.1 * b.0), a.0 * b.0 + a.1 * b.1);
-        let inv = 1.0 / (na * nb).sqrt();
-        Some((y, x, y * inv, x * inv))
+        Some((y, x, na * nb))
     }
 
     /// `m·k`: a signed column of `m` for a coordinate axis.
@@ -155,10 +156,28 @@ impl UnitAxis {
 /// An angle with its sine and cosine: `(θ, sin θ, cos θ)`.
 pub(crate) type Angle = (f64, f64, f64);
 
-/// An angle still to be taken, with its sine and cosine:
-/// `(y, x, sin θ, cos θ)` for `θ = atan2(y, x)`. The closed form collects
-/// these and takes the `atan2` of several at once ([`crate::trig::atan2_lanes`]).
-pub(crate) type Pending = (f64, f64, f64, f64);
+/// An angle of subproblem 1 still to be taken, with its sine and cosine:
+/// `(y, x, n)` for `θ = atan2(y, x)`, `sin θ = y/√n`, `cos θ = x/√n`
+/// (`n = x² + y²`, the product of the two vectors' squared lengths across
+/// the axis). The closed form collects these and takes several at once
+/// ([`crate::trig::atan2_lanes`], [`unit_lanes`]).
+pub(crate) type Pending = (f64, f64, f64);
+
+/// `(y/√n, x/√n)` for every lane: the sines and cosines of [`Pending`]
+/// angles, two lanes per SSE2 square root and division.
+#[inline(always)]
+pub(crate) fn unit_lanes<const N: usize>(
+    y: &[f64; N],
+    x: &[f64; N],
+    n: &[f64; N],
+) -> ([f64; N], [f64; N]) {
+    let (mut s, mut c) = ([0.0; N], [0.0; N]);
+    for i in 0..N {
+        let inv = 1.0 / n[i].sqrt();
+        (s[i], c[i]) = (y[i] * inv, x[i] * inv);
+    }
+    (s, c)
+}
 
 /// What [`trig_pairs`] finds: the solutions' `(sin θ, cos θ)`, how
 /// many, and δ's `(y, x)`.
@@ -246,8 +265,8 @@ pub(crate) fn sp1(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Opt
     Some(crate::trig::atan2(k.dot(&a.cross(&b)), a.dot(&b)))
 }
 
-/// [`sp1`] with the angle left to take, and its sine and cosine (from
-/// one square root).
+/// [`sp1`] with the angle, its sine and cosine left to take (see
+/// [`Pending`]).
 #[inline]
 pub(crate) fn sp1_yx(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> Option<Pending> {
     let a = p1 - k * k.dot(p1);
@@ -257,9 +276,7 @@ pub(crate) fn sp1_yx(k: &Vector3<f64>, p1: &Vector3<f64>, p2: &Vector3<f64>) -> 
         return None;
     }
     let (y, x) = (k.dot(&a.cross(&b)), a.dot(&b));
-    // a and b are both across k, so x² + y² = |a|²·|b|².
-    let inv = 1.0 / (na * nb).sqrt();
-    Some((y, x, y * inv, x * inv))
+    Some((y, x, na * nb))
 }
 
 /// Subproblem 3: θ with `‖rot(k, θ)·p1 − p2‖ = d`. Returns the angles, how
