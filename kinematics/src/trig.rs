@@ -279,6 +279,8 @@ const PIO4_LO: f64 = PIO2_LO / 2.0;
 /// Above this either component falls back to the standard library (so
 /// that `a + b` in the reduction cannot overflow), as does NaN.
 const LANES_MAX: f64 = 1e300;
+/// The least positive double (subnormal).
+const TINY: f64 = 5e-324;
 
 /// `atan2(y[i], x[i])` for every lane, without a branch per lane, written
 /// so that the compiler evaluates two lanes per SSE2 instruction (baseline
@@ -301,17 +303,21 @@ pub(crate) fn atan2_lanes<const N: usize>(y: [f64; N], x: [f64; N]) -> [f64; N] 
     let mut ok = true;
     for i in 0..N {
         let (ay, ax) = (y[i].abs(), x[i].abs());
-        // `&`, not `&&`: no branch; false for NaN.
-        ok &= (ay <= LANES_MAX) & (ax <= LANES_MAX);
         let swap = ay > ax;
         let a = if swap { ax } else { ay };
         let b = if swap { ay } else { ax };
+        // b is the larger magnitude, and NaN if x is (a NaN y makes a and
+        // the result NaN, as the standard library's): one test for every
+        // lane that falls back.
+        ok &= b <= LANES_MAX;
         let kb = if a > TAN_PI_8 * b { 1.0 } else { 0.0 };
         // (a − b)/(a + b) or a/b, blended by arithmetic (kb·b is b or 0,
         // exactly): as a select of two quotients the compiler would take
-        // both divisions. b = 0 only at the origin (a = 0 too): u = 0.
+        // both divisions. b = 0 only at the origin (a = 0 too): the least
+        // double instead (below any other b) makes u = 0.
         let num = a - kb * b;
-        let den = if b == 0.0 { 1.0 } else { b + kb * a };
+        let den = b + kb * a;
+        let den = if den < TINY { TINY } else { den };
         let u = num / den;
         // The first octant's angle is kb·π/4 + atan(u); the second's
         // π/2 − that; across the y axis (x's sign bit) π − that.
