@@ -420,7 +420,7 @@ impl SphericalWrist {
                 (y1[i], x1[i], n1[i], solved1[i]) = (y, x, n, true);
             }
         }
-        let [q1s, s1s, c1s] = self.take::<4, 2>(&y1, &x1, &n1, false);
+        let ((s1s, c1s), q1s) = (unit_lanes(&y1, &x1, &n1), self.atan2s(y1, x1));
         let mut arms = [(Vector3::zeros(), Vector3::zeros(), [(0.0, 0.0, 1.0); 3]); 4];
         for (i, (&((t0, s0, c0), _, t1, u1, q2), arm)) in
             elbows[..count].iter().zip(&mut arms).enumerate()
@@ -534,9 +534,17 @@ impl SphericalWrist {
             }
             out
         } else {
-            let (s, c) = unit_lanes(y, x, n);
-            [self.atan2s(*y, *x), s, c]
+            self.take_all(y, x, n)
         }
+    }
+
+    /// [`Self::take`] of all `N` lanes: the wrist without the free flip.
+    /// Out of line, so that the flip's path (paper-6dof's) stays compact
+    /// in the instruction cache.
+    #[inline(never)]
+    fn take_all<const N: usize>(&self, y: &[f64; N], x: &[f64; N], n: &[f64; N]) -> [[f64; N]; 3] {
+        let (s, c) = unit_lanes(y, x, n);
+        [self.atan2s(*y, *x), s, c]
     }
 
     /// The wrist's forearm and wrist angles for one arm configuration

@@ -334,13 +334,23 @@ pub(crate) fn atan2_lanes<const N: usize>(y: [f64; N], x: [f64; N]) -> [f64; N] 
         out[i] = r.copysign(y[i]);
     }
     if !ok {
-        for i in 0..N {
-            if !(y[i].abs() <= LANES_MAX && x[i].abs() <= LANES_MAX) {
-                out[i] = y[i].atan2(x[i]);
-            }
-        }
+        lanes_fall_back(&y, &x, &mut out);
     }
     out
+}
+
+/// The lanes [`atan2_lanes`] leaves to the standard library. Out of line
+/// and cold: the closed form inlines a batch per pass, and the fall-back
+/// (non-finite or huge input, never on a reachable pose) would otherwise
+/// be copied into each.
+#[cold]
+#[inline(never)]
+fn lanes_fall_back(y: &[f64], x: &[f64], out: &mut [f64]) {
+    for ((o, &y), &x) in out.iter_mut().zip(y).zip(x) {
+        if !(y.abs() <= LANES_MAX && x.abs() <= LANES_MAX) {
+            *o = y.atan2(x);
+        }
+    }
 }
 
 #[cfg(test)]
