@@ -615,23 +615,12 @@ async fn system_rows(
     let d = |a: &str, b: &str, name: &str| {
         metric(b, name).unwrap_or(f64::NAN) - metric(a, name).unwrap_or(f64::NAN)
     };
-    // The cycles' histograms end at 5 ms: a quantile past it reads NaN there.
-    let us = |t: &str, name: &str| match metric(t, name) {
-        Some(v) if v.is_finite() => format!("{:.0}", v * 1e6),
-        Some(_) => "> 5000".to_string(),
-        None => "n/a".to_string(),
-    };
     let cycles = d(&m0, &m1, "modarm_motion_ctrl_cycles_total");
     row(
         rows,
         "bus cycle 2 ms",
         "period jitter p50 / p99 / p99.9 since start",
-        format!(
-            "{} / {} / {} µs",
-            us(&m1, "modarm_motion_ctrl_period_jitter_p50_seconds"),
-            us(&m1, "modarm_motion_ctrl_period_jitter_p99_seconds"),
-            us(&m1, "modarm_motion_ctrl_period_jitter_p999_seconds")
-        ),
+        jitter_quantiles(&m1, "modarm_motion_ctrl"),
         "p99 ≤ 200 µs",
     );
     row(
@@ -658,12 +647,7 @@ async fn system_rows(
         rows,
         "master cycle 2 ms",
         "period jitter p50 / p99 / p99.9 since start",
-        format!(
-            "{} / {} / {} µs",
-            us(&p1, "modarm_master_period_jitter_p50_seconds"),
-            us(&p1, "modarm_master_period_jitter_p99_seconds"),
-            us(&p1, "modarm_master_period_jitter_p999_seconds")
-        ),
+        jitter_quantiles(&p1, "modarm_master"),
         "as motion-ctrl's (p99 ≤ 200 µs)",
     );
     row(
@@ -724,9 +708,11 @@ async fn system_rows(
         use tokio_modbus::prelude::*;
         tcp::connect_slave(a.modbus.parse()?, Slave(1)).await?
     };
+    // A short move each: enough of them for a p99 in the full run.
+    let move_reps = if quick { reps } else { 100 };
     let mut lat = Vec::new();
     let mut added = Vec::new();
-    for i in 0..reps {
+    for i in 0..move_reps {
         let base = c.with(|s| s.telemetry.clone()).unwrap_or_default();
         let q: Vec<f64> = base["joints"]
             .as_array()
@@ -774,14 +760,14 @@ async fn system_rows(
         rows,
         "move_j sent → first RPDO1 whose target moved a count, incl. the jerk-limited start",
         lat,
-        reps,
+        move_reps,
         "≤ 2 cycles (4 ms) p99 to the first RPDO carrying the motion",
     );
     latency_row(
         rows,
         "the same less the profile's own time to that count (less a cycle of the master's lead): what the tiers add",
         added,
-        reps,
+        move_reps,
         "≤ 2 cycles (4 ms) p99 to the first RPDO carrying the motion",
     );
 
@@ -1121,21 +1107,11 @@ async fn one_ms_rows(
     let d = |a: &str, b: &str, name: &str| {
         metric(b, name).unwrap_or(f64::NAN) - metric(a, name).unwrap_or(f64::NAN)
     };
-    let us = |name: &str| match metric(&m1, name) {
-        Some(v) if v.is_finite() => format!("{:.0}", v * 1e6),
-        Some(_) => "> 5000".to_string(),
-        None => "n/a".to_string(),
-    };
     row(
         rows,
         "bus cycle 1 ms",
         "period jitter p50 / p99 / p99.9 since start",
-        format!(
-            "{} / {} / {} µs",
-            us("modarm_motion_ctrl_period_jitter_p50_seconds"),
-            us("modarm_motion_ctrl_period_jitter_p99_seconds"),
-            us("modarm_motion_ctrl_period_jitter_p999_seconds")
-        ),
+        jitter_quantiles(&m1, "modarm_motion_ctrl"),
         "p99 ≤ 200 µs",
     );
     row(
@@ -1178,12 +1154,18 @@ async fn one_ms_rows(
 /// One latency row: median and max of the samples, and how many of the tries gave one.
 fn latency_row(rows: &mut Vec<Row>, what: &str, lat: Vec<f64>, reps: usize, target: &'static str) {
     let l = sorted(lat);
+    // A p99 from fewer than 100 samples would be the maximum by another name.
+    let p99 = if l.len() >= 100 {
+        format!(", p99 {:.1} ms", pct(&l, 0.99))
+    } else {
+        String::new()
+    };
     row(
         rows,
         "latency",
         format!("{what} ({} of {reps})", l.len()),
         format!(
-            "median {:.1} ms, max {:.1} ms",
+            "median {:.1} ms{p99}, max {:.1} ms",
             pct(&l, 0.5),
             l.last().copied().unwrap_or(f64::NAN)
         ),
@@ -1230,6 +1212,18 @@ fn profile_first_count(
         planner.step(dt, &mut out);
         (rad_to_counts(out.q[0]) != start).then_some(f64::from(k) * dt)
     })
+}
+
+/// The period jitter's p50 / p99 / p99.9 of the cycle whose metrics start
+/// with `prefix`, from a `/metrics` text. The histograms end at 5 ms: a
+/// quantile past it reads NaN there.
+fn jitter_quantiles(text: &str, prefix: &str) -> String {
+    let us = |q: &str| match metric(text, &format!("{prefix}_period_jitter_{q}_seconds")) {
+        Some(v) if v.is_finite() => format!("{:.0}", v * 1e6),
+        Some(_) => "> 5000".to_string(),
+        None => "n/a".to_string(),
+    };
+    format!("{} / {} / {} µs", us("p50"), us("p99"), us("p999"))
 }
 
 fn last_rpdo(seen: &Seen, node: u32) -> Option<proto::canopen::Rpdo1> {
