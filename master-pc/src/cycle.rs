@@ -1,8 +1,9 @@
 //! The master cycle task: one Modbus FC23 transaction per period on absolute deadlines, with reconnection.
 //!
-//! Thin async wrapper around [`Controller`]: wait for the deadline, write the
-//! setpoints and read the feedback in one transaction, apply the operator's
-//! commands, update, publish the snapshot and the state changes.
+//! Thin async wrapper around [`Controller`]: wait for the deadline (woken by
+//! [`Ticker`]'s thread), apply the operator's commands, plan the setpoints,
+//! write them and read the feedback in one transaction, take the feedback
+//! in, publish the snapshot and the state changes.
 
 use std::sync::atomic::Ordering::{Acquire, Relaxed, Release};
 use std::sync::atomic::{AtomicBool, AtomicU64};
