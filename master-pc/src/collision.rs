@@ -550,14 +550,14 @@ impl CollisionDetector {
         hit
     }
 
-    /// Joint `j`'s threshold now: its setting plus the allowance for its
-    /// momentum ([`MOMENTUM_MARGIN_PER_S`]).
     /// Whether the collision stop is on for any joint: with every threshold
     /// off the estimate is only reported.
     pub fn armed(&self) -> bool {
         self.thresholds.iter().any(|t| t.is_finite())
     }
 
+    /// Joint `j`'s threshold now: its setting plus the allowance for its
+    /// momentum ([`MOMENTUM_MARGIN_PER_S`]).
     fn threshold_at(&self, j: usize) -> f64 {
         self.thresholds[j] + MOMENTUM_MARGIN_PER_S * self.momentum[j].abs()
     }

@@ -930,7 +930,12 @@ mod tests {
 
     fn controller() -> Controller {
         let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
-        Controller::new(Arc::new(a.clone()), Planner::new(&a), thresholds(&a, 15.0))
+        controller_with(thresholds(&a, 15.0))
+    }
+
+    fn controller_with(collision_thresholds: [f64; MAX_JOINTS]) -> Controller {
+        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
+        Controller::new(Arc::new(a.clone()), Planner::new(&a), collision_thresholds)
     }
 
     /// A field level that follows the written setpoints at once.
@@ -961,7 +966,11 @@ mod tests {
     }
 
     fn enabled_at(q: &[f64; 6]) -> Controller {
-        let mut c = controller();
+        enable(controller(), q)
+    }
+
+    /// `c` enabled with the arm at `q`.
+    fn enable(mut c: Controller, q: &[f64; 6]) -> Controller {
         let sp = *c.setpoints();
         c.update(
             LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, q)),
@@ -1259,25 +1268,7 @@ mod tests {
         assert_eq!(c.state(), OperatorState::ProtectiveStop, "position control");
         // With the collision stop off the estimate is only reported: its
         // being unknown stops nothing.
-        let a = kinematics::Assembly::builtin("paper-6dof").unwrap();
-        let mut c = Controller::new(
-            Arc::new(a.clone()),
-            Planner::new(&a),
-            [f64::INFINITY; MAX_JOINTS],
-        );
-        let sp = *c.setpoints();
-        c.update(
-            LinkInput::Feedback(&feedback(&sp, Cia402State::SwitchOnDisabled, &q)),
-            DT,
-        );
-        c.command(ControlOp::Enable).unwrap();
-        for _ in 0..2 {
-            let sp = *c.setpoints();
-            c.update(
-                LinkInput::Feedback(&feedback(&sp, Cia402State::OperationEnabled, &q)),
-                DT,
-            );
-        }
+        let mut c = enable(controller_with([f64::INFINITY; MAX_JOINTS]), &q);
         assert_eq!(c.state(), OperatorState::Enabled);
         run(&mut c);
         assert_eq!(c.state(), OperatorState::Enabled, "collision stop off");
