@@ -722,9 +722,12 @@ async fn system_rows(
         target[0] += if i % 2 == 0 { 0.05 } else { -0.05 };
         let before = last_rpdo_target(&seen, 1);
         let held = {
+            use proto::modbus::{from_micro, join_i32, setpoint};
             use tokio_modbus::client::Reader;
-            let r = modbus.read_holding_registers(10, 2).await??;
-            f64::from(((u32::from(r[0]) << 16) | u32::from(r[1])) as i32) * 1e-6
+            let r = modbus
+                .read_holding_registers(setpoint::target(0), 2)
+                .await??;
+            from_micro(join_i32(r[0], r[1]))
         };
         spread_phase(i).await;
         let t = Instant::now();
@@ -1173,8 +1176,8 @@ fn latency_row(rows: &mut Vec<Row>, what: &str, lat: Vec<f64>, reps: usize, targ
     );
 }
 
-/// The master's cycle, s.
-const MASTER_PERIOD_S: f64 = 0.002;
+/// The master's cycle, s: the bench's systems run master-pc's default.
+const MASTER_PERIOD_S: f64 = master_pc::DEFAULT_CYCLE_US as f64 * 1e-6;
 
 /// Waits a different share of a master cycle before request `i`'s sending:
 /// a request sent right after a telemetry message, as each one would be

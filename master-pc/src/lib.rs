@@ -44,6 +44,9 @@ use crate::metrics::Metrics;
 use crate::planner::Planner;
 use crate::session::Shared;
 
+/// The master cycle's period unless configured, µs (DESIGN.md's 2 ms).
+pub const DEFAULT_CYCLE_US: u64 = 2000;
+
 /// Configuration of master-pc; every field is a flag with an environment variable.
 #[derive(Debug, Clone, clap::Args)]
 pub struct Config {
@@ -63,7 +66,7 @@ pub struct Config {
     #[arg(long, env = "MODARM_ASSEMBLY", default_value = "paper-6dof")]
     pub assembly: String,
     /// Master cycle period, µs.
-    #[arg(long, env = "MODARM_MASTER_CYCLE_US", default_value_t = 2000)]
+    #[arg(long, env = "MODARM_MASTER_CYCLE_US", default_value_t = DEFAULT_CYCLE_US)]
     pub cycle_us: u64,
     /// Telemetry rate to each client until it subscribes, Hz (0–500).
     #[arg(long, env = "MODARM_MASTER_TELEMETRY_HZ", default_value_t = 50.0)]
@@ -101,7 +104,7 @@ impl Config {
             modbus: modbus.to_string(),
             token: token.into(),
             assembly: "paper-6dof".into(),
-            cycle_us: 2000,
+            cycle_us: DEFAULT_CYCLE_US,
             telemetry_hz: 50.0,
             enable_timeout_ms: 5000,
             collision_threshold_nm: ThresholdSetting::Largest(
