@@ -216,6 +216,16 @@ const AT: [f64; 11] = [
 ];
 const PI_LO: f64 = 1.224_646_799_147_353_207_2e-16;
 
+/// fdlibm's atan series of `x` (|x| < 7/16): `atan x = x − x·series(x)`.
+#[inline(always)]
+fn atan_series(x: f64) -> f64 {
+    let z = x * x;
+    let w = z * z;
+    let s1 = z * (AT[0] + w * (AT[2] + w * (AT[4] + w * (AT[6] + w * (AT[8] + w * AT[10])))));
+    let s2 = w * (AT[1] + w * (AT[3] + w * (AT[5] + w * (AT[7] + w * AT[9]))));
+    s1 + s2
+}
+
 /// `atan x` for `x ≥ 0` (fdlibm's `atan`).
 #[inline(always)]
 fn atan_pos(x: f64) -> f64 {
@@ -230,14 +240,11 @@ fn atan_pos(x: f64) -> f64 {
     } else {
         (3, -1.0 / x)
     };
-    let z = x * x;
-    let w = z * z;
-    let s1 = z * (AT[0] + w * (AT[2] + w * (AT[4] + w * (AT[6] + w * (AT[8] + w * AT[10])))));
-    let s2 = w * (AT[1] + w * (AT[3] + w * (AT[5] + w * (AT[7] + w * AT[9]))));
+    let s = atan_series(x);
     if id == usize::MAX {
-        x - x * (s1 + s2)
+        x - x * s
     } else {
-        ATAN_HI[id] - ((x * (s1 + s2) - ATAN_LO[id]) - x)
+        ATAN_HI[id] - ((x * s - ATAN_LO[id]) - x)
     }
 }
 
@@ -325,11 +332,7 @@ pub(crate) fn atan2_lanes<const N: usize>(y: [f64; N], x: [f64; N]) -> [f64; N] 
         let xs = 1.0f64.copysign(x[i]);
         let k = 2.0 - xs * (2.0 - k1);
         let v = (xs * s1) * u;
-        let z = v * v;
-        let w = z * z;
-        let t1 = z * (AT[0] + w * (AT[2] + w * (AT[4] + w * (AT[6] + w * (AT[8] + w * AT[10])))));
-        let t2 = w * (AT[1] + w * (AT[3] + w * (AT[5] + w * (AT[7] + w * AT[9]))));
-        let atan_v = v - v * (t1 + t2);
+        let atan_v = v - v * atan_series(v);
         let r = k * PIO4_HI + (k * PIO4_LO + atan_v);
         out[i] = r.copysign(y[i]);
     }
