@@ -254,6 +254,12 @@ impl Cycle {
         self.load.fraction()
     }
 
+    /// Voids the master's enable, granted or pending: only a new edge enables again.
+    fn void_enable(&mut self) {
+        self.enable_latch = false;
+        self.enable_pending = false;
+    }
+
     /// Latches a trip: the first cause's code is kept; every drive quick stops.
     fn trip(&mut self, code: FaultCode, joint: Option<usize>) {
         if self.fault == FaultCode::None {
@@ -261,8 +267,7 @@ impl Cycle {
             self.fault_joint = joint;
         }
         self.tripped = true;
-        self.enable_latch = false;
-        self.enable_pending = false;
+        self.void_enable();
         if code == FaultCode::MasterWatchdog {
             self.watchdog_tripped = true;
         }
@@ -308,8 +313,7 @@ impl Cycle {
         self.ingest_nodes(input);
 
         if !cmd.has(CommandWord::ENABLE) {
-            self.enable_latch = false;
-            self.enable_pending = false;
+            self.void_enable();
         }
 
         let bus_ok = self.bus_ok(input);
@@ -365,8 +369,7 @@ impl Cycle {
                     boot_count: inp.boot_count,
                     ..NodeState::default()
                 };
-                self.enable_latch = false;
-                self.enable_pending = false;
+                self.void_enable();
                 if was_moving {
                     self.trip(FaultCode::DriveLost, Some(j));
                 }
