@@ -368,22 +368,26 @@ async fn a_quick_stop_from_the_master_reaches_the_drives_before_the_next_sync() 
     master.set(CommandWord::ENABLE | CommandWord::QUICK_STOP, 0, 0);
     let seen = listener.await.unwrap();
     // The cycle sends node 1 one RPDO1 after each SYNC. The quick stop the
-    // master raised between two SYNCs goes out at once: node 1 sees its
-    // cycle's RPDO1 and then the quick stop before the next SYNC, rather
-    // than the quick stop only after it.
+    // master raised goes out at once besides, without waiting for the next
+    // SYNC: between the SYNCs around the first quick stop node 1 gets two
+    // RPDO1s. (Whether the first of them is the cycle's own depends on where
+    // the write fell: one that came while the cycle read the registers goes
+    // in the cycle's RPDO1 right after the SYNC and at once again after it,
+    // which the test once took for a late quick stop.)
     let quick = Controlword::QUICK_STOP_CMD.0;
     let first = seen
         .iter()
         .position(|c| *c == Some(quick))
         .expect("a quick stop RPDO1 for node 1");
-    let since_sync = seen[..first]
+    let before = seen[..first]
         .iter()
         .rev()
         .take_while(|c| c.is_some())
         .count();
+    let after = seen[first + 1..].iter().take_while(|c| c.is_some()).count();
     assert!(
-        since_sync >= 1,
-        "the first quick stop RPDO1 came right after a SYNC, not between two: {seen:?}"
+        before + 1 + after >= 2,
+        "the first quick stop RPDO1 went out only in the cycle's own, not at once: {seen:?}"
     );
     let fb = wait_feedback(
         &mut mc.modbus().await,
